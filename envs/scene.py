@@ -1,0 +1,144 @@
+"""The contract every benchmark scene fulfils.
+
+A scene owns two things that never mix: the *dynamics* of the benchmark (numpy, pymunk, MuJoCo or
+ogbench, exactly as the image benchmark steps them) and a MuJoCo *geometry* model that a range
+sensor casts rays into. ``pose(state)`` writes a state into the geometry only, so sensing a goal or
+re-sensing a recorded dataset never disturbs the physics.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+__all__ = ["Mount", "Scene", "oblique_mount"]
+
+
+@dataclass(frozen=True)
+class Mount:
+    """Where the range sensor sits: an eye, the world point it looks at and a vertical field of view.
+
+    ``camera`` names a camera of the geometry model instead; its pose and fovy then win.
+    """
+
+    eye: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    lookat: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    fovy_deg: float = 45.0
+    max_range: float = 10.0
+    camera: str | None = None
+
+
+def oblique_mount(radius: float, max_range: float) -> Mount:
+    """The derived oblique pose: eye at 2.5 R on the 45° azimuth / 45° elevation bearing.
+
+    The field of view ``2 asin(R / d)`` just holds the scene's bounding sphere, so no pose is tuned by
+    hand (paper, Appendix C).
+
+    Examples:
+        >>> m = oblique_mount(np.hypot(1.12 * np.sqrt(2), 0.20), 8.0)
+        >>> [round(v, 4) for v in m.eye], round(m.fovy_deg, 3)
+        ([1.9956, 1.9956, 2.8222], 47.156)
+    """
+    d = 2.5 * radius
+    el = az = np.pi / 4
+    eye = (d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), d * np.sin(el))
+    return Mount(eye=tuple(float(v) for v in eye), lookat=(0.0, 0.0, 0.0),
+                 fovy_deg=float(np.degrees(2 * np.arcsin(radius / d))), max_range=max_range)
+
+
+class Scene(abc.ABC):
+    """One benchmark scene: dynamics, success rule, 3-D target and sensor geometry.
+
+    Subclasses set the class attributes and implement the abstract methods. States are float64
+    vectors of length ``state_dim`` in the layouts of SPEC §1; ``goal_state`` has the same layout.
+    """
+
+    name: str
+    action_dim: int
+    state_dim: int
+    target_dim: int
+    max_episode_steps: int
+    mount: Mount
+
+    def __init__(self) -> None:
+        self.goal_state: np.ndarray | None = None
+
+    # -- geometry --------------------------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model the sensor casts into (goal markers absent or invisible)."""
+
+    @abc.abstractmethod
+    def pose(self, state: np.ndarray) -> mujoco.MjData:
+        """Return the geometry data posed at ``state`` (kinematics only, physics untouched)."""
+
+    @property
+    def ground_geoms(self) -> tuple[int, ...]:
+        """Geom ids that count as ground in scan statistics."""
+        return (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "ground"),)
+
+    # -- dynamics --------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def sample_task(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Draw a start state and a goal state as the benchmark does."""
+
+    @abc.abstractmethod
+    def set_state(self, state: np.ndarray) -> None:
+        """Put the simulator into ``state`` exactly (``get_state`` then returns it bit for bit)."""
+
+    @abc.abstractmethod
+    def get_state(self) -> np.ndarray:
+        """The current full physical state, float64."""
+
+    @abc.abstractmethod
+    def step(self, action: np.ndarray) -> bool:
+        """Advance one env step; return whether the goal was reached during it."""
+
+    @abc.abstractmethod
+    def success(self, state: np.ndarray, goal_state: np.ndarray) -> bool:
+        """The scene's success rule comparing a state with a goal state."""
+
+    @abc.abstractmethod
+    def target_world(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The 3-D target of ``state`` in the world frame: ``(points (k, 3), directions (m, 3))``.
+
+        Points are transformed into the sensor frame with translation, directions (headings) by the
+        rotation only; concatenated they make the ``target_dim``-vector of SPEC §7.
+        """
+
+    # -- helpers shared by all scenes ------------------------------------------------------------
+    def check_state(self, state, what: str = "state") -> np.ndarray:
+        """Validate a state vector and return it as float64."""
+        arr = np.asarray(state, dtype=np.float64)
+        if arr.shape != (self.state_dim,):
+            raise ValueError(
+                f"{self.name}: {what} must have shape ({self.state_dim},), got {tuple(arr.shape)}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{self.name}: {what} contains NaN or inf: {arr}")
+        return arr
+
+    def check_action(self, action) -> np.ndarray:
+        """Validate an action vector and return it as float64."""
+        arr = np.asarray(action, dtype=np.float64)
+        if arr.shape != (self.action_dim,):
+            raise ValueError(
+                f"{self.name}: action must have shape ({self.action_dim},), got {tuple(arr.shape)}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{self.name}: action contains NaN or inf: {arr}")
+        return arr
+
+    def reset_to(self, state: np.ndarray, goal_state: np.ndarray) -> None:
+        """Start an episode from a given state toward a given goal."""
+        goal = self.check_state(goal_state, "goal_state")
+        self.set_state(self.check_state(state))
+        self.goal_state = goal.copy()
+
+    def render(self, state: np.ndarray) -> np.ndarray | None:
+        """An RGB picture of the simulator at ``state`` (H, W, 3) uint8, or None if it has no view."""
+        return None
