@@ -3,7 +3,14 @@
 No torch here: everything in this package can be used without the learning stack.
 """
 
-from envs.scene import Mount, Scene, oblique_mount
+import os
+
+# Headless machines render simulator views in software (OSMesa): EGL contexts of two different
+# models in one process crash Mesa's driver. A desktop keeps MuJoCo's own default.
+if "DISPLAY" not in os.environ:
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+from envs.scene import Mount, Scene, oblique_mount  # noqa: E402
 
 __all__ = ["Mount", "Scene", "oblique_mount", "SCENES", "make_scene"]
 

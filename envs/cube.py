@@ -14,10 +14,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from envs.scene import Mount, Scene
+from envs.scene import Mount, Scene, render_rgb
 
 with warnings.catch_warnings():
-    # ogbench imports mujoco.viewer, whose glfw import warns once on a headless machine (no DISPLAY).
+    # ogbench imports mujoco.viewer, whose glfw may warn on a headless machine (no DISPLAY).
     warnings.simplefilter("ignore")
     from ogbench.manipspace import mjcf_utils
     from ogbench.manipspace.envs.cube_env import CubeEnv
@@ -65,7 +65,6 @@ class Cube(Scene):
         self._marker = int(m.body(MARKER_BODY).mocapid[0])
         self._floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self._geom_data = mujoco.MjData(m)
-        self._renderer: mujoco.Renderer | None | bool = None  # False once creation failed
         self.set_state(self.get_state())
 
     # -- ogbench access --------------------------------------------------------------------------
@@ -90,6 +89,8 @@ class Cube(Scene):
         d.qvel[:] = s[NQ:]
         self._place_marker(d)
         mujoco.mj_kinematics(self.model, d)
+        mujoco.mj_comPos(self.model, d)
+        mujoco.mj_camlight(self.model, d)  # camera poses (the sensor mount) are not part of mj_kinematics
         return d
 
     @property
@@ -132,8 +133,8 @@ class Cube(Scene):
         env, m, d = self._env, self._env.model, self._env.data
         d.qpos[:] = s[:NQ]
         d.qvel[:] = s[NQ:]
-        # The solver's warm start is the only hidden dynamic state: clear it so that a set state and an
-        # action sequence always give the same trajectory.
+        # The solver's warm start is the one piece of data beyond qpos/qvel that a step reads: clear it so
+        # that a set state and an action sequence give the same trajectory whatever ran before.
         d.qacc_warmstart[:] = 0.0
         self._place_marker(d)
         mujoco.mj_forward(m, d)
@@ -174,17 +175,7 @@ class Cube(Scene):
     # -- views and export ------------------------------------------------------------------------
     def render(self, state) -> np.ndarray | None:
         """An RGB view from the ``front_pixels`` camera of the geometry posed at ``state`` (None without GL)."""
-        if self._renderer is None:
-            try:
-                with warnings.catch_warnings():  # glfw warns before failing on a headless machine
-                    warnings.simplefilter("ignore")
-                    self._renderer = mujoco.Renderer(self.model, RENDER_SIZE, RENDER_SIZE)
-            except Exception:  # no OpenGL context on this machine
-                self._renderer = False
-        if self._renderer is False:
-            return None
-        self._renderer.update_scene(self.pose(state), camera=self.mount.camera)
-        return self._renderer.render().copy()
+        return render_rgb(self.model, self.pose(state), self.mount.camera, RENDER_SIZE)
 
     def export_mjcf(self, path) -> Path:
         """Write the compiled scene as a plain MJCF file with its mesh files beside it; return the path."""
@@ -199,9 +190,3 @@ class Cube(Scene):
         for fname, payload in assets.items():
             (path.parent / fname).write_bytes(payload)
         return path
-
-    def close(self) -> None:
-        """Free the cached renderer."""
-        if self._renderer:
-            self._renderer.close()
-        self._renderer = None

@@ -1,7 +1,7 @@
 """Push-T: a kinematic pusher shoves a T-shaped block on a 512 px table (pymunk dynamics).
 
 The dynamics reproduce the image benchmark substep for substep (SPEC §1): a fresh pymunk space is
-built on every ``set_state`` so that no contact or solver cache from an earlier trajectory leaks into
+built on every ``set_state`` so that no contact or solver cache of an earlier trajectory leaks into
 the next one. A light MuJoCo scene mirrors the table, its walls, the T and the pusher as geometry
 (mocap bodies, never stepped) so that a range sensor has something to see.
 """
@@ -49,6 +49,10 @@ SUCCESS_ANGLE = np.pi / 9
 
 # Mirror geometry.
 BLOCK_HEIGHT = AGENT_HEIGHT = 0.15
+# The ground reaches half a canvas beyond the walls (half-size = the canvas's width, 2.56 m), as in
+# Two-Room: the oblique sensor then sees ~2000 misses and ~98 % ground per frame (paper Table 1).
+# A ground cut at the canvas edge (1.28 m) would leave ~6800 of the 10k rays without a return.
+GROUND_HALF = CANVAS * PX
 TARGET_Z = 0.075
 
 # Render colours (the benchmark's named pygame colours).
@@ -90,7 +94,7 @@ def _mirror_xml() -> str:
         walls.append(f'<geom name="wall_{i}" type="capsule" size="{WALL_RADIUS * PX}" '
                      f'fromto="{ax} {ay} {WALL_RADIUS * PX} {bx} {by} {WALL_RADIUS * PX}" '
                      f'rgba="0.83 0.83 0.83 1"/>')
-    half = CANVAS / 2 * PX
+    half = GROUND_HALF
     block_rgba = "0.47 0.53 0.6 1"
     return f"""
 <mujoco model="pusht_mirror">

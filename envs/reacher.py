@@ -14,7 +14,7 @@ from importlib import resources
 import mujoco
 import numpy as np
 
-from envs.scene import Scene, oblique_mount
+from envs.scene import Scene, oblique_mount, render_rgb
 
 __all__ = ["Reacher3D"]
 
@@ -63,7 +63,6 @@ class Reacher3D(Scene):
         self._geom = mujoco.MjData(self._model)  # geometry only (kinematics)
         self._hand = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, "hand")
         self._finger = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, "finger")
-        self._renderer = None  # mujoco.Renderer once made, False if OpenGL is unavailable
         mujoco.mj_forward(self._model, self._data)
         mujoco.mj_kinematics(self._model, self._geom)
 
@@ -120,18 +119,10 @@ class Reacher3D(Scene):
 
     def render(self, state) -> np.ndarray | None:
         """An oblique RGB view (240x240) of the arm at ``state``, or None without OpenGL."""
-        if self._renderer is None:
-            try:
-                self._renderer = mujoco.Renderer(self._model, RENDER_SIZE, RENDER_SIZE)
-            except Exception:  # no OpenGL platform (MUJOCO_GL unset or unusable)
-                self._renderer = False
-        if self._renderer is False:
-            return None
         data = self.pose(state)
         mujoco.mj_camlight(self._model, data)  # light poses; kinematics alone leaves them unset
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         cam.lookat[:] = (0.0, 0.0, 0.03)
         cam.distance, cam.azimuth, cam.elevation = 0.75, -135.0, -45.0  # the sensor's bearing
-        self._renderer.update_scene(data, camera=cam)
-        return self._renderer.render().copy()
+        return render_rgb(self._model, data, cam, RENDER_SIZE)

@@ -9,12 +9,13 @@ re-sensing a recorded dataset never disturbs the physics.
 from __future__ import annotations
 
 import abc
+import warnings
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-__all__ = ["Mount", "Scene", "oblique_mount"]
+__all__ = ["Mount", "Scene", "oblique_mount", "render_rgb"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,25 @@ def oblique_mount(radius: float, max_range: float) -> Mount:
     eye = (d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), d * np.sin(el))
     return Mount(eye=tuple(float(v) for v in eye), lookat=(0.0, 0.0, 0.0),
                  fovy_deg=float(np.degrees(2 * np.arcsin(radius / d))), max_range=max_range)
+
+
+def render_rgb(model: mujoco.MjModel, data: mujoco.MjData, camera, size: int) -> np.ndarray | None:
+    """One RGB picture of posed geometry, or None where this machine has no OpenGL.
+
+    The renderer is made and closed per picture: pictures are rare, and two live EGL contexts of
+    different models crash some drivers.
+    """
+    try:
+        with warnings.catch_warnings():  # glfw warns before failing on a machine without a display
+            warnings.simplefilter("ignore")
+            renderer = mujoco.Renderer(model, size, size)
+    except Exception:  # no usable OpenGL platform
+        return None
+    try:
+        renderer.update_scene(data, camera=camera)
+        return renderer.render().copy()
+    finally:
+        renderer.close()
 
 
 class Scene(abc.ABC):

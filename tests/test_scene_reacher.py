@@ -82,13 +82,21 @@ def test_state_round_trip_is_exact(scene):
     np.testing.assert_array_equal(other.get_state(), after_a)
 
 
+def _mass_matrix(model, data):
+    """The dense joint-space inertia M(q) column by column (mj_mulM is stable across MuJoCo versions)."""
+    mass, res = np.zeros((model.nv, model.nv)), np.zeros(model.nv)
+    for j, e in enumerate(np.eye(model.nv)):
+        mujoco.mj_mulM(model, data, res, e)
+        mass[:, j] = res
+    return mass
+
+
 def _euler_substep(model, qpos, qvel, ctrl):
     """One MuJoCo Euler step by hand: damping implicit (M + h D), as mj_Euler does by default."""
     d = mujoco.MjData(model)
     d.qpos[:], d.qvel[:] = qpos, qvel
     mujoco.mj_forward(model, d)
-    mass = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, mass, d.qM)
+    mass = _mass_matrix(model, d)
     h, damping = model.opt.timestep, model.dof_damping
     force = model.actuator_gear[:, 0] * ctrl - damping * qvel - d.qfrc_bias
     qacc = np.linalg.solve(mass + h * np.diag(damping), force)
@@ -114,8 +122,7 @@ def test_damping_decays_velocity(scene):
         s = scene.get_state()
         d.qpos[:], d.qvel[:] = s[:2], s[2:]
         mujoco.mj_forward(scene.model, d)
-        mass = np.zeros((2, 2))
-        mujoco.mj_fullM(scene.model, mass, d.qM)
+        mass = _mass_matrix(scene.model, d)
         energies.append(0.5 * s[2:] @ mass @ s[2:])
         scene.step(np.zeros(2))
     assert all(b < a for a, b in zip(energies, energies[1:]))
@@ -204,7 +211,7 @@ def test_sensor_sees_only_the_visible_geometry(scene):
     assert set(names) >= {"ground", "root", "link1", "link2", "finger"}
     ground = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ground")
     assert scene.ground_geoms == (ground,)
-    np.testing.assert_array_equal(m.geom_size[ground][:2], [0.3, 0.3])
+    np.testing.assert_array_equal(m.geom_size[ground][:2], [1.0, 1.0])
 
 
 def test_pose_geometry(scene):

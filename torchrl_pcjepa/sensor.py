@@ -103,7 +103,7 @@ class RangeSensor:
             if model.body_weldid[body] != 0:
                 raise ValueError(f"camera {mount.camera!r} is on a moving body; the sensor must be static")
             data = mujoco.MjData(model)
-            mujoco.mj_kinematics(model, data)
+            mujoco.mj_forward(model, data)  # kinematics alone does not place cameras
             self.origin = data.cam_xpos[cid].copy()
             self.cam_rot = data.cam_xmat[cid].reshape(3, 3).copy()
             fovy = float(model.cam_fovy[cid])

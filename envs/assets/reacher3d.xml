@@ -2,7 +2,7 @@
   Reacher3D: the dm_control reacher arm rebuilt as a standalone scene for a range sensor.
 
   Dynamics are dm_control's: the inertia comes only from its capsules and finger sphere (group 3,
-  invisible, massless for nothing else). What the sensor sees (groups 0-1, opaque) are massless boxes
+  alpha 0, the only geoms in inertiagrouprange). What the sensor sees (groups 0-1, opaque) are massless boxes
   and a static post; contacts are off, so none of them ever touch. No target geom: goal markers
   never appear in a scan.
 -->
@@ -31,8 +31,9 @@
 
   <worldbody>
     <light name="light" directional="true" pos="0 0 1" dir="0 0 -1" diffuse="0.7 0.7 0.7"/>
-    <!-- dm_control's arena: a finite 0.6 m x 0.6 m floor -->
-    <geom name="ground" type="plane" size="0.3 0.3 0.1" group="0" density="0" rgba="0.25 0.35 0.45 1"/>
+    <!-- The floor reaches 1 m from the post (dm_control's arena is 0.3): the oblique sensor then
+         sees ~14 misses per frame, the paper's Table 1. -->
+    <geom name="ground" type="plane" size="1 1 0.1" group="0" density="0" rgba="0.25 0.35 0.45 1"/>
     <geom name="root" class="visible" type="cylinder" pos="0 0 0.025" size="0.03 0.025"
           rgba="0.5 0.5 0.5 1"/>
 

@@ -1,0 +1,59 @@
+"""Pictures of scans: a 3-D scatter coloured by height beside the simulator's own view (Figure 1)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from torchrl_pcjepa.sensor import SENTINEL  # noqa: E402
+
+__all__ = ["plot_scan", "save_scan_png"]
+
+TITLES = {"tworoom": "Two-Room", "pusht": "Push-T", "reacher": "Reacher3D", "cube": "OGBench Cube"}
+
+
+def plot_scan(ax, cloud_sensor: np.ndarray, sensor, ground: np.ndarray | None = None,
+              title: str = "") -> None:
+    """Scatter a sensor-frame cloud in world coordinates on a 3-D axis, coloured by world height.
+
+    With a per-ray ``ground`` mask the view is cropped to the entities and the floor around them,
+    since far ground returns would otherwise shrink the scene to a few pixels.
+    """
+    valid = ~(cloud_sensor == SENTINEL).all(-1)
+    pts = sensor.sensor_to_world(cloud_sensor[valid].astype(np.float64))
+    if ground is not None and (~ground[valid]).sum() > 10:
+        things = pts[~ground[valid]]
+        centre = (things.min(0) + things.max(0)) / 2
+        half = 0.6 * (things.max(0) - things.min(0))[:2].max() + 0.05
+        keep = (np.abs(pts[:, :2] - centre[:2]) <= half).all(1)
+        pts = pts[keep]
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis", s=2.5, linewidths=0)
+    lo, hi = pts.min(0), pts.max(0)
+    # Heights are exaggerated (at least a third of the widest extent) so entities stand out.
+    ax.set_box_aspect(np.maximum(hi - lo, 0.33 * (hi - lo).max()))
+    eye = sensor.origin
+    ax.view_init(elev=40, azim=float(np.degrees(np.arctan2(eye[1], eye[0]))))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title(f"{title}  ({int(valid.sum())} returns, {int((~valid).sum())} misses)", fontsize=9)
+
+
+def save_scan_png(path, panels: list[tuple]) -> None:
+    """One row per scene: ``(name, simulator RGB or None, sensor-frame cloud, sensor, ground mask)``."""
+    fig = plt.figure(figsize=(9, 4 * len(panels)))
+    for row, (name, rgb, cloud, sensor, ground) in enumerate(panels):
+        title = TITLES.get(name, name)
+        if rgb is not None:
+            ax = fig.add_subplot(len(panels), 2, 2 * row + 1)
+            ax.imshow(rgb)
+            ax.set_title(f"{title}: simulator view", fontsize=9)
+            ax.axis("off")
+        ax3 = fig.add_subplot(len(panels), 2, 2 * row + 2, projection="3d")
+        plot_scan(ax3, cloud, sensor, ground, f"{title}: range scan")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
