@@ -5,8 +5,9 @@ return nothing inside ``max_range`` take the sentinel ``-1`` in all three coordi
 
 Speed comes from what the sensor knows about its scene, never from approximation: the sensor does not
 move, so the static geometry is cast once and cached; each frame then recasts only the rays whose
-pixels the bounding spheres of moving geoms can cover, against moving geoms only. The result equals a
-plain ``mujoco.mj_multiRay`` over all rays (``RangeSensor.cast_plain``, kept for tests and benchmarks).
+pixels the bounding spheres of moving geoms can cover, against moving geoms only (primitives through
+MuJoCo, meshes through :mod:`torchrl_pcjepa.meshcast`). The result equals a plain
+``mujoco.mj_multiRay`` over all rays (``RangeSensor.cast_plain``, kept for tests and benchmarks).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import mujoco
 import numpy as np
 
 from envs.scene import Mount
+from torchrl_pcjepa.meshcast import MeshSet, cast_meshes, pixel_rects
 
 __all__ = ["RangeSensor", "SENTINEL", "pinhole_directions"]
 
@@ -131,10 +133,16 @@ class RangeSensor:
         self._model.geom_group[:] = np.where(self.visible, 0, _HIDDEN_GROUP)
         self._group = np.array([1, 0, 0, 0, 0, 0], np.uint8)
         self._static = self._cast_static(model)
-        self._moving_ids = np.flatnonzero(self.moving)
-        self._rbound = model.geom_rbound[self._moving_ids]
+        self._aabb = model.geom_aabb.copy()
         self._tan_y = np.tan(np.radians(fovy) / 2)
         self._tan_x = self._tan_y * self.width / self.height
+        # Moving meshes go through our pruned BVH traversal, moving primitives through MuJoCo.
+        is_mesh = model.geom_type == mujoco.mjtGeom.mjGEOM_MESH
+        self._mesh_ids = np.flatnonzero(self.moving & is_mesh)
+        self._prim_ids = np.flatnonzero(self.moving & ~is_mesh)
+        self._meshes = MeshSet(model, self._mesh_ids) if self._mesh_ids.size else None
+        self._prim_model = copy.deepcopy(self._model)
+        self._prim_model.geom_group[self._mesh_ids] = _HIDDEN_GROUP
 
     @property
     def num_rays(self) -> int:
@@ -157,47 +165,29 @@ class RangeSensor:
         mujoco.mj_kinematics(static_model, data)
         return self._cast(static_model, data, self._dirs_flat, True)
 
-    def _candidate_rays(self, data: mujoco.MjData) -> np.ndarray:
-        """Indices of rays whose pixel lies in the projected bounding box of some moving geom."""
-        mask = np.zeros((self.height, self.width), bool)
-        if self._moving_ids.size == 0:
-            return np.flatnonzero(mask)
-        c = (data.geom_xpos[self._moving_ids] - self.origin) @ self.cam_rot  # camera frame
-        depth, r = -c[:, 2], self._rbound
-        for (cx, cy, _), z, rb in zip(c, depth, r):
-            if rb <= 0 or z <= rb:  # unbounded geom, or sphere reaching the sensor plane: all rays
-                if z < -rb and rb > 0:
-                    continue  # entirely behind the sensor
-                mask[:] = True
-                break
-            cols = self._pixel_span(cx, z, rb, self._tan_x, self.width, flip=False)
-            rows = self._pixel_span(cy, z, rb, self._tan_y, self.height, flip=True)
-            if cols is not None and rows is not None:
-                mask[rows[0]:rows[1], cols[0]:cols[1]] = True
-        return np.flatnonzero(mask.reshape(-1))
-
-    @staticmethod
-    def _pixel_span(u, z, r, tan_half, n, flip):
-        """Pixel index range [a, b) whose centres fall in the tangent cone of a sphere along one axis."""
-        centre = np.arctan2(u, z)
-        half = np.arcsin(min(1.0, r / np.hypot(u, z)))
-        lo, hi = np.tan(centre - half) / tan_half, np.tan(centre + half) / tan_half  # in [-1, 1] = image
-        if flip:
-            lo, hi = -hi, -lo
-        # pixel k has centre (k + 0.5) / n * 2 - 1; one pixel of margin absorbs rounding
-        a = max(0, int(np.floor((lo + 1) / 2 * n - 0.5)) - 1)
-        b = min(n, int(np.ceil((hi + 1) / 2 * n - 0.5)) + 2)
-        return (a, b) if a < b else None
+    def _rects(self, data: mujoco.MjData, ids: np.ndarray) -> np.ndarray:
+        return pixel_rects(self.origin, self.cam_rot, data.geom_xpos[ids], data.geom_xmat[ids],
+                           self._aabb[ids], self._tan_x, self._tan_y, self.width, self.height)
 
     def cast(self, data: mujoco.MjData) -> ScanResult:
         """Hit distance and geom id per ray for a geometry posed in ``data``."""
         dist, geom = self._static.dist.copy(), self._static.geom.copy()
-        idx = self._candidate_rays(data)
-        if idx.size:
-            hit = self._cast(self._model, data, np.ascontiguousarray(self.directions[idx].reshape(-1)),
-                             False)
+        if self._prim_ids.size:
+            mask = np.zeros((self.height, self.width), bool)
+            for r0, r1, c0, c1 in self._rects(data, self._prim_ids):
+                mask[r0:r1, c0:c1] = True
+            idx = np.flatnonzero(mask.reshape(-1))
+            hit = self._cast(self._prim_model, data,
+                             np.ascontiguousarray(self.directions[idx].reshape(-1)), False)
             closer = (hit.geom >= 0) & ((dist[idx] < 0) | (hit.dist < dist[idx]))
             dist[idx[closer]], geom[idx[closer]] = hit.dist[closer], hit.geom[closer]
+        if self._meshes is not None:
+            ms, ids = self._meshes, self._mesh_ids
+            best = np.where(geom >= 0, dist, self.max_range)
+            cast_meshes(self.origin, self.directions, self.width, self._rects(data, ids),
+                        data.geom_xpos[ids], data.geom_xmat[ids], ids, ms.root, ms.box, ms.left,
+                        ms.right, ms.first, ms.count, ms.tris, best, geom)
+            dist = np.where(geom >= 0, best, -1.0)
         return ScanResult(dist, geom)
 
     def cast_plain(self, data: mujoco.MjData) -> ScanResult:
