@@ -24,18 +24,22 @@ def plot_scan(ax, cloud_sensor: np.ndarray, sensor, ground: np.ndarray | None = 
     """
     valid = ~(cloud_sensor == SENTINEL).all(-1)
     pts = sensor.sensor_to_world(cloud_sensor[valid].astype(np.float64))
-    if ground is not None and (~ground[valid]).sum() > 10:
-        things = pts[~ground[valid]]
+    is_ground = np.zeros(len(pts), bool) if ground is None else ground[valid]
+    if (~is_ground).sum() > 10:
+        things = pts[~is_ground]
         centre = (things.min(0) + things.max(0)) / 2
         half = 0.6 * (things.max(0) - things.min(0))[:2].max() + 0.05
         keep = (np.abs(pts[:, :2] - centre[:2]) <= half).all(1)
-        pts = pts[keep]
-    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis", s=2.5, linewidths=0)
+        pts, is_ground = pts[keep], is_ground[keep]
+    # Entities are drawn larger than the floor so that a small pusher or agent stays visible.
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis",
+               s=np.where(is_ground, 1.5, 6.0), linewidths=0)
     lo, hi = pts.min(0), pts.max(0)
     # Heights are exaggerated (at least a third of the widest extent) so entities stand out.
     ax.set_box_aspect(np.maximum(hi - lo, 0.33 * (hi - lo).max()))
     eye = sensor.origin
-    ax.view_init(elev=40, azim=float(np.degrees(np.arctan2(eye[1], eye[0]))))
+    # Seen from the sensor's side, turned 30° so that heights read as heights.
+    ax.view_init(elev=35, azim=float(np.degrees(np.arctan2(eye[1], eye[0]))) + 30)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")

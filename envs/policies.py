@@ -1,0 +1,480 @@
+"""Data-collection policies, one per scene (SPEC §1 "data policy"), numpy only.
+
+Every policy has the same two-call interface: ``reset(scene, rng)`` right after
+``scene.reset_to(start, goal)``, then ``act(scene, rng)`` once per env step for the scene's current state.
+Actions are float64 vectors of shape ``(scene.action_dim,)`` inside [-1, 1]. All randomness is drawn from
+the ``rng`` argument, so an episode is a function of the task and the seed alone.
+
+- ``tworoom``: the benchmark's noisy goal-seeking expert (door centre first when the goal is in the other
+  room), action noise 2.0, action-repeat probability 0.05.
+- ``pusht``: a scripted quasi-static pushing expert: it scores contact points on the T's outline by how
+  well a frictionless push there moves the T toward the goal pose, walks around the T to the best one and
+  pushes; Gaussian action noise.
+- ``reacher``: uniform random actions.
+- ``cube``: ogbench's own scripted pick-and-place oracle (``CubePlanOracle`` with the noise of ogbench's
+  "play" datasets, or ``CubeMarkovOracle`` with the Gaussian noise of its "noisy" datasets) fed with
+  ``scene.info()``; ogbench's global ``np.random`` draws are seeded from ``rng``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+
+__all__ = ["DataPolicy", "TwoRoomExpert", "PushTExpert", "ReacherRandom", "CubeOracle", "POLICIES",
+           "make_policy"]
+
+
+class DataPolicy:
+    """A data-collection policy for one scene.
+
+    Call ``reset`` once after ``scene.reset_to(start, goal)``, then ``act`` before every ``scene.step``.
+
+    Examples:
+        >>> from envs.tworoom import TwoRoom
+        >>> scene, policy, rng = TwoRoom(), make_policy("tworoom"), np.random.default_rng(0)
+        >>> scene.reset_to(*scene.sample_task(rng))
+        >>> policy.reset(scene, rng)
+        >>> actions = []
+        >>> for _ in range(5):
+        ...     actions.append(policy.act(scene, rng))
+        ...     _ = scene.step(actions[-1])
+        >>> a = np.stack(actions)
+        >>> a.shape, a.dtype, bool(np.all(np.abs(a) <= 1.0))
+        ((5, 2), dtype('float64'), True)
+    """
+
+    name: str = "base"
+
+    def reset(self, scene, rng: np.random.Generator) -> None:
+        """Start an episode; ``scene`` already holds the start state and ``scene.goal_state``."""
+
+    def act(self, scene, rng: np.random.Generator) -> np.ndarray:
+        """The action for the scene's current state: shape ``(scene.action_dim,)``, float64, in [-1, 1]."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _out(action, dim: int) -> np.ndarray:
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(dim), -1.0, 1.0)
+        return np.where(np.isfinite(a), a, 0.0)
+
+
+# ------------------------------------------------------------------------------------------------------
+# Two-Room
+# ------------------------------------------------------------------------------------------------------
+class TwoRoomExpert(DataPolicy):
+    """The image benchmark's Two-Room expert: door centre first if the goal is in the other room.
+
+    The unit direction toward the waypoint gets Gaussian noise of std ``action_noise``; with probability
+    ``repeat_prob`` the previous action is emitted again instead; the result is clipped to [-1, 1]. The
+    waypoint is the door centre (112, 49) while the agent is on the other side of the wall from the goal
+    and farther than ``door_tol`` px from the door centre, the goal otherwise.
+    """
+
+    name = "tworoom"
+
+    def __init__(self, action_noise: float = 2.0, repeat_prob: float = 0.05, door_tol: float = 10.5):
+        from envs.tworoom import DOOR_Y, WALL_X
+        self.action_noise = float(action_noise)
+        self.repeat_prob = float(repeat_prob)
+        self.door_tol = float(door_tol)
+        self.wall_x = float(WALL_X)
+        self.door = np.array([WALL_X, DOOR_Y], dtype=np.float64)
+        self._last: np.ndarray | None = None
+
+    def reset(self, scene, rng) -> None:
+        self._last = None
+
+    def waypoint(self, agent: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Where the noise-free expert heads from ``agent`` toward ``goal`` (px)."""
+        other_room = (agent[0] > self.wall_x) != (goal[0] > self.wall_x)
+        if other_room and np.linalg.norm(self.door - agent) > self.door_tol:
+            return self.door
+        return goal
+
+    def act(self, scene, rng) -> np.ndarray:
+        agent = scene.get_state()
+        goal = np.asarray(scene.goal_state, dtype=np.float64)
+        d = self.waypoint(agent, goal) - agent
+        n = float(np.linalg.norm(d))
+        action = d / n if n > 1e-8 else np.zeros(2)
+        if self.action_noise > 0:
+            action = action + rng.normal(0.0, self.action_noise, size=2)
+        if self._last is not None and self.repeat_prob > 0 and rng.uniform() < self.repeat_prob:
+            action = self._last
+        self._last = self._out(action, 2)
+        return self._last.copy()
+
+
+# ------------------------------------------------------------------------------------------------------
+# Push-T
+# ------------------------------------------------------------------------------------------------------
+def _rot(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _segment_hits_rect(p0: np.ndarray, p1: np.ndarray, rect) -> bool:
+    """Whether the segment p0-p1 meets the axis-aligned rectangle (u0, u1, v0, v1) (Liang-Barsky)."""
+    u0, u1, v0, v1 = rect
+    d = p1 - p0
+    t0, t1 = 0.0, 1.0
+    for p, q in ((-d[0], p0[0] - u0), (d[0], u1 - p0[0]), (-d[1], p0[1] - v0), (d[1], v1 - p0[1])):
+        if abs(p) < 1e-12:
+            if q < 0:
+                return False
+            continue
+        t = q / p
+        if p < 0:
+            t0 = max(t0, t)
+        else:
+            t1 = min(t1, t)
+        if t0 > t1:
+            return False
+    return True
+
+
+def _tee_outline(step: float, agent_r: float):
+    """Candidate contact points on the T's outline with outward normals, body coordinates.
+
+    Points closer than the pusher's radius to a concave corner are left out (a pusher there would touch
+    both faces), and so are the last 3 px before a convex corner (a push there slides off).
+    """
+    # (start, end, outward normal, concave ends) walking the outline.
+    edges = [
+        ((-60, 0), (60, 0), (0, -1), (False, False)),     # top of the bar
+        ((60, 0), (60, 30), (1, 0), (False, False)),      # right end of the bar
+        ((60, 30), (15, 30), (0, 1), (False, True)),      # underside of the bar, right
+        ((15, 30), (15, 120), (1, 0), (True, False)),     # right of the stem
+        ((15, 120), (-15, 120), (0, 1), (False, False)),  # foot of the stem
+        ((-15, 120), (-15, 30), (-1, 0), (False, True)),  # left of the stem
+        ((-15, 30), (-60, 30), (0, 1), (True, False)),    # underside of the bar, left
+        ((-60, 30), (-60, 0), (-1, 0), (False, False)),   # left end of the bar
+    ]
+    pts, nrm = [], []
+    for a, b, n, (conc_a, conc_b) in edges:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        length = float(np.linalg.norm(b - a))
+        lo = agent_r + 1.0 if conc_a else 3.0
+        hi = length - (agent_r + 1.0 if conc_b else 3.0)
+        k = max(int(np.floor((hi - lo) / step)), 0) + 1
+        for s in np.linspace(lo, hi, k):
+            pts.append(a + (b - a) * s / length)
+            nrm.append(n)
+    return np.asarray(pts, float), np.asarray(nrm, float)
+
+
+def _offset_ring(hull: np.ndarray, d: float, per_corner: int = 3) -> np.ndarray:
+    """Waypoints ``d`` outside a convex polygon (counter-clockwise in a y-down frame is fine either way).
+
+    Each corner is rounded by ``per_corner`` points on the arc between its two edge normals.
+    """
+    n = len(hull)
+    centre = hull.mean(axis=0)
+    out = []
+    for k in range(n):
+        prev, cur, nxt = hull[k - 1], hull[k], hull[(k + 1) % n]
+        normals = []
+        for a, b in ((prev, cur), (cur, nxt)):
+            e = b - a
+            nrm = np.array([e[1], -e[0]]) / np.linalg.norm(e)
+            if nrm @ (a - centre) < 0:
+                nrm = -nrm
+            normals.append(np.arctan2(nrm[1], nrm[0]))
+        a0, a1 = normals
+        da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+        for t in np.linspace(0.0, 1.0, per_corner):
+            ang = a0 + t * da
+            out.append(cur + d * np.array([np.cos(ang), np.sin(ang)]))
+    return np.asarray(out)
+
+
+class PushTExpert(DataPolicy):
+    """A scripted, noisy Push-T expert that moves and turns the T toward the goal pose.
+
+    The T slides without friction and stops as soon as nothing pushes it (pymunk damping 0), so a push at
+    outline point ``p`` with outward normal ``n`` moves it quasi-statically along ``f = -n`` and turns it by
+    ``(p - com) x f / I``. Each candidate contact is scored by how well that motion matches the desired one
+    (toward the goal's centre of mass, and toward the goal angle); the pusher keeps a chosen contact (in
+    the T's body frame, so it follows the T) until a clearly better one appears or ``commit`` steps have
+    passed. To reach a contact it walks straight when the path is clear of the T (inflated by the pusher's
+    radius), otherwise around a circle about the T's centre of mass. Actions are relative PD targets:
+    ``a = clip((waypoint - agent) / 100, -1, 1)`` plus Gaussian noise of std ``noise``.
+    """
+
+    name = "pusht"
+
+    def __init__(self, noise: float = 0.1, push_depth: float = 20.0, max_move: float = 40.0,
+                 angle_weight: float = 1.0, commit: int = 12, switch_margin: float = 0.25,
+                 place_px: float = 8.0, place_rad: float = 0.15):
+        from envs import pusht as P
+        self._P = P
+        self.noise = float(noise)
+        self.push_depth = float(push_depth)
+        self.max_move = float(max_move)
+        self.angle_weight = float(angle_weight)
+        self.commit = int(commit)
+        self.switch_margin = float(switch_margin)
+        self.place_px, self.place_rad = float(place_px), float(place_rad)
+        self.r = float(P.AGENT_RADIUS)
+        self.cog = np.asarray(P.BLOCK_COG, float)
+        self.gyration = float(np.sqrt(P.BLOCK_MOMENT / P.BLOCK_MASS))
+        self.pts, self.nrm = _tee_outline(7.5, self.r)
+        corners = np.array([[-60, 0], [60, 0], [60, 30], [15, 120], [-15, 120], [-60, 30]], float)
+        self.orbit_r = float(np.max(np.linalg.norm(corners - self.cog, axis=1))) + self.r + 10.0
+        self.ring = _offset_ring(corners, self.r + 12.0)
+        self.rects = [(u0 - self.r - 1, u1 + self.r + 1, v0 - self.r - 1, v1 + self.r + 1)
+                      for u0, u1, v0, v1 in (P.BAR_RECT, P.STEM_RECT)]
+        self.lo, self.hi = 5.0 + self.r + 2.0, 506.0 - self.r - 2.0  # pusher targets inside the walls
+        self._contact: int | None = None
+        self._held = 0
+
+    def reset(self, scene, rng) -> None:
+        self._contact, self._held = None, 0
+
+    # -- geometry ---------------------------------------------------------------------------------
+    def _world(self, pos, rot, body):
+        return pos + body @ rot.T
+
+    def _blocked(self, pos, rot, a, b) -> bool:
+        """Whether the pusher's straight path a -> b (world) crosses the T inflated by its radius."""
+        ab, bb = (np.asarray([a, b]) - pos) @ rot  # world -> body
+        return any(_segment_hits_rect(ab, bb, rect) for rect in self.rects)
+
+    def scores(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """How well a push at each candidate contact moves the T toward ``goal`` (higher is better)."""
+        pos, theta = state[2:4], float(state[4])
+        rot = _rot(theta)
+        com = pos + rot @ self.cog
+        goal_com = goal[2:4] + _rot(float(goal[4])) @ self.cog
+        e = goal_com - com
+        v_des = e / max(float(np.linalg.norm(e)), 40.0)
+        e_ang = float(self._P.wrap_angle(goal[4] - theta))
+        w_des = float(np.clip(e_ang / 0.5, -1.0, 1.0))
+        p = self._world(pos, rot, self.pts)
+        f = -(self.nrm @ rot.T)
+        score = f @ v_des + self.angle_weight * w_des * _cross(p - com, f) / self.gyration
+        approach = p - f * (self.r + 3.0)
+        outside = np.any((approach < self.lo) | (approach > self.hi), axis=1)
+        return np.where(outside, -np.inf, score)
+
+    # -- control ----------------------------------------------------------------------------------
+    def waypoint(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Where the noise-free pusher wants to be after this step (px)."""
+        agent, pos, theta = state[0:2], state[2:4], float(state[4])
+        rot = _rot(theta)
+        com = pos + rot @ self.cog
+        goal_rot = _rot(float(goal[4]))
+        goal_com = goal[2:4] + goal_rot @ self.cog
+        placed = (np.linalg.norm(goal_com - com) < self.place_px
+                  and abs(float(self._P.wrap_angle(goal[4] - theta))) < self.place_rad)
+        if placed:
+            # The T is in place: bring the pusher to the goal's pusher position without touching it.
+            self._contact = None
+            target = self._navigate(agent, goal[0:2], pos, rot, com)
+        else:
+            target = self._push_target(state, goal, agent, pos, rot, com)
+        move = target - agent
+        n = float(np.linalg.norm(move))
+        if n > self.max_move:
+            move = move * (self.max_move / n)
+        return np.clip(agent + move, self.lo, self.hi)
+
+    def _navigate(self, agent, dest, pos, rot, com) -> np.ndarray:
+        """The next pusher target on the way to ``dest``: straight if clear of the T, else around it.
+
+        Around means along a ring of waypoints just outside the T's convex hull (consecutive ring points
+        always see each other), in the direction whose ring points stay inside the walls and whose path is
+        shorter, skipping ahead to the farthest ring point in plain view.
+        """
+        if not self._blocked(pos, rot, agent, dest):
+            return dest
+        raw = self._world(pos, rot, self.ring)
+        ring = np.clip(raw, self.lo, self.hi)
+        bad = np.any(np.abs(ring - raw) > 1e-9, axis=1)
+        free_a = np.array([not self._blocked(pos, rot, agent, q) for q in ring])
+        free_d = np.array([not self._blocked(pos, rot, q, dest) for q in ring])
+        if not free_a.any() or not free_d.any():  # wedged against the T: step away from its centre
+            rel = agent - com
+            return com + rel / max(float(np.linalg.norm(rel)), 1e-6) * self.orbit_r
+        dist_a = np.where(free_a, np.linalg.norm(ring - agent, axis=1), np.inf)
+        dist_d = np.where(free_d, np.linalg.norm(ring - dest, axis=1), np.inf)
+        i, j, m = int(np.argmin(dist_a)), int(np.argmin(dist_d)), len(ring)
+        best_path, best_cost = None, np.inf
+        for direction in (1, -1):
+            path = [(i + direction * k) % m for k in range((direction * (j - i)) % m + 1)]
+            pts = ring[path]
+            hops = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() if len(path) > 1 else 0.0
+            blocked = sum(self._blocked(pos, rot, pts[k], pts[k + 1]) for k in range(len(path) - 1))
+            cost = hops + 1000.0 * (int(bad[path].sum()) + blocked)
+            if cost < best_cost:
+                best_path, best_cost = path, cost
+        target = ring[best_path[0]]
+        for k in best_path[1:]:
+            if not free_a[k]:
+                break
+            target = ring[k]
+        return target
+
+    def _push_target(self, state, goal, agent, pos, rot, com) -> np.ndarray:
+        """Choose (or keep) a contact and return the pusher's next target for it."""
+        s = self.scores(state, goal)
+        best = int(np.argmax(s))
+        c = self._contact
+        keep = (c is not None and self._held < self.commit and np.isfinite(s[c])
+                and s[c] > 0.0 and s[c] >= s[best] - self.switch_margin)
+        if not keep:
+            if c != best:
+                self._held = 0
+            c = self._contact = best
+        self._held += 1
+        p = self._world(pos, rot, self.pts[c])
+        f = -(rot @ self.nrm[c])
+        approach = p - f * (self.r + 3.0)
+        if np.linalg.norm(agent - approach) < 8.0 or np.linalg.norm(agent - (p - f * self.r)) < 12.0:
+            return p - f * self.r + f * self.push_depth  # in contact: push along f through the contact
+        return self._navigate(agent, approach, pos, rot, com)
+
+    def act(self, scene, rng) -> np.ndarray:
+        state = scene.get_state()
+        goal = np.asarray(scene.goal_state, dtype=np.float64)
+        target = self.waypoint(state, goal)
+        action = (target - state[0:2]) / self._P.ACTION_SCALE
+        if self.noise > 0:
+            action = action + rng.normal(0.0, self.noise, size=2)
+        return self._out(action, 2)
+
+
+# ------------------------------------------------------------------------------------------------------
+# Reacher
+# ------------------------------------------------------------------------------------------------------
+class ReacherRandom(DataPolicy):
+    """Uniform random actions in [-1, 1]^2 (SPEC §1: the Reacher data are random)."""
+
+    name = "reacher"
+
+    def act(self, scene, rng) -> np.ndarray:
+        return rng.uniform(-1.0, 1.0, size=int(scene.action_dim)).astype(np.float64)
+
+
+# ------------------------------------------------------------------------------------------------------
+# Cube
+# ------------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _global_numpy_seeded(rng: np.random.Generator):
+    """Seed numpy's legacy global RNG from ``rng`` for the block, then restore what it held."""
+    saved = np.random.get_state()
+    np.random.seed(int(rng.integers(0, 2**32)))
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
+
+
+class CubeOracle(DataPolicy):
+    """ogbench's scripted pick-and-place oracle toward the goal's cube position.
+
+    ``oracle="plan"`` (default) is ``CubePlanOracle(noise=0.1, noise_smoothing=0.5)``, the non-Markovian
+    oracle with temporally correlated plan noise that ogbench's (and the image benchmark's) "play" cube
+    datasets were collected with; ``oracle="markov"`` is ``CubeMarkovOracle(min_norm=0.4)`` with ogbench's
+    "noisy" dataset noise, a per-episode level ``xi ~ U(0, noise)`` and Gaussian action noise of std
+    ``(xi, xi, xi, 3 xi, 10 xi)``. The oracles draw from numpy's global RNG (in ``reset`` only); that RNG is
+    seeded from ``rng`` around the call and restored afterwards. The target is ogbench's target marker,
+    which ``Cube.reset_to`` places at the goal's cube pose.
+
+    The plan oracle reads a clock (``info['time']``); it gets the number of control steps since ``reset``
+    instead of the simulator's absolute time, so episodes do not depend on what ran before. A plan takes
+    about 90 of the 200 steps; when it is over and the cube is not at the target (``replan=True``), the
+    oracle plans again from the current state, as ogbench's generator starts a new task when an oracle is
+    done (ogbench draws a new target; here the episode's goal is fixed).
+    """
+
+    name = "cube"
+
+    def __init__(self, oracle: str = "plan", noise: float = 0.1, noise_smoothing: float = 0.5,
+                 min_norm: float = 0.4, replan: bool = True):
+        if oracle not in ("plan", "markov"):
+            raise ValueError(f"cube: oracle must be 'plan' or 'markov', got {oracle!r}")
+        self.kind = oracle
+        self.noise = float(noise)
+        self.noise_smoothing = float(noise_smoothing)
+        self.min_norm = float(min_norm)
+        self.replan = bool(replan)
+        self._oracle = None
+        self._env = None
+        self._t0 = 0.0
+        self._xi = 0.0
+        self.replans = 0
+
+    def _make(self, env):
+        if self._oracle is None or self._env is not env:
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
+                from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
+            if self.kind == "plan":
+                self._oracle = CubePlanOracle(env=env, noise=self.noise, noise_smoothing=self.noise_smoothing)
+            else:
+                self._oracle = CubeMarkovOracle(env=env, min_norm=self.min_norm)
+            self._env = env
+        return self._oracle
+
+    def _info(self, scene) -> dict:
+        info = scene.info()
+        dt = float(scene.env._control_timestep)
+        k = int(round((float(info["time"][0]) - self._t0) / dt))
+        info["time"] = np.array([k * dt])
+        return info
+
+    def _restart(self, scene, rng) -> None:
+        oracle = self._make(scene.env)
+        self._t0 = float(scene.info()["time"][0])
+        info = self._info(scene)
+        with _global_numpy_seeded(rng):
+            oracle.reset(None, info)
+
+    def reset(self, scene, rng) -> None:
+        self.replans = 0
+        self._restart(scene, rng)
+        if self.kind == "markov":
+            self._xi = float(rng.uniform(0.0, self.noise))
+
+    def act(self, scene, rng) -> np.ndarray:
+        oracle = self._oracle
+        if oracle is None:
+            raise RuntimeError("cube: call reset(scene, rng) before act")
+        if (self.replan and oracle.done and scene.goal_state is not None
+                and not scene.success(scene.get_state(), scene.goal_state)):
+            self.replans += 1
+            self._restart(scene, rng)
+        action = np.asarray(oracle.select_action(None, self._info(scene)), dtype=np.float64)
+        if self.kind == "markov":
+            xi = self._xi
+            action = action + rng.normal(0.0, [xi, xi, xi, 3 * xi, 10 * xi])
+        return self._out(action, 5)
+
+
+# ------------------------------------------------------------------------------------------------------
+POLICIES = {"tworoom": TwoRoomExpert, "pusht": PushTExpert, "reacher": ReacherRandom, "cube": CubeOracle}
+
+
+def make_policy(name: str, **kwargs) -> DataPolicy:
+    """The data policy of a scene by name; ``kwargs`` go to its constructor.
+
+    Examples:
+        >>> type(make_policy("reacher")).__name__
+        'ReacherRandom'
+        >>> make_policy("maze")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown policy 'maze'; valid names: cube, pusht, reacher, tworoom
+    """
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; valid names: {', '.join(sorted(POLICIES))}")
+    return POLICIES[name](**kwargs)
