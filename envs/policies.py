@@ -119,24 +119,30 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _segment_hits_rect(p0: np.ndarray, p1: np.ndarray, rect) -> bool:
-    """Whether the segment p0-p1 meets the axis-aligned rectangle (u0, u1, v0, v1) (Liang-Barsky)."""
-    u0, u1, v0, v1 = rect
+def _segments_hit_rects(p0: np.ndarray, p1: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    """Which segments ``p0[...]-p1[...]`` meet any of the axis-aligned rectangles ``rects`` (R, 4).
+
+    Rectangles are (u0, u1, v0, v1); the test is Liang-Barsky clipping, vectorised over segments.
+
+    Examples:
+        >>> _segments_hit_rects(np.array([[-2.0, 0.0], [-2.0, 2.0]]), np.array([[2.0, 0.0], [2.0, 2.0]]),
+        ...                     np.array([[-1.0, 1.0, -1.0, 1.0]])).tolist()
+        [True, False]
+    """
+    p0 = np.asarray(p0, float)[..., None, :]
+    p1 = np.asarray(p1, float)[..., None, :]
     d = p1 - p0
-    t0, t1 = 0.0, 1.0
-    for p, q in ((-d[0], p0[0] - u0), (d[0], u1 - p0[0]), (-d[1], p0[1] - v0), (d[1], v1 - p0[1])):
-        if abs(p) < 1e-12:
-            if q < 0:
-                return False
-            continue
-        t = q / p
-        if p < 0:
-            t0 = max(t0, t)
-        else:
-            t1 = min(t1, t)
-        if t0 > t1:
-            return False
-    return True
+    x0, y0, dx, dy = p0[..., 0], p0[..., 1], d[..., 0], d[..., 1]
+    u0, u1, v0, v1 = (rects[:, k] for k in range(4))
+    P = np.stack(np.broadcast_arrays(-dx, dx, -dy, dy), -1)
+    Q = np.stack(np.broadcast_arrays(x0 - u0, u1 - x0, y0 - v0, v1 - y0), -1)
+    flat = np.abs(P) < 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        T = Q / np.where(flat, 1.0, P)
+    t0 = np.max(np.where(~flat & (P < 0), T, 0.0), axis=-1)
+    t1 = np.min(np.where(~flat & (P > 0), T, 1.0), axis=-1)
+    hit = ~np.any(flat & (Q < 0), axis=-1) & (t0 <= t1)
+    return np.any(hit, axis=-1)
 
 
 def _tee_outline(step: float, agent_r: float):
@@ -170,26 +176,22 @@ def _tee_outline(step: float, agent_r: float):
 
 
 def _offset_ring(hull: np.ndarray, d: float, per_corner: int = 3) -> np.ndarray:
-    """Waypoints ``d`` outside a convex polygon (counter-clockwise in a y-down frame is fine either way).
-
-    Each corner is rounded by ``per_corner`` points on the arc between its two edge normals.
-    """
+    """Points ``d`` outside a convex polygon, in order around it; each corner is rounded by an arc."""
     n = len(hull)
     centre = hull.mean(axis=0)
     out = []
     for k in range(n):
         prev, cur, nxt = hull[k - 1], hull[k], hull[(k + 1) % n]
-        normals = []
+        angles = []
         for a, b in ((prev, cur), (cur, nxt)):
             e = b - a
             nrm = np.array([e[1], -e[0]]) / np.linalg.norm(e)
             if nrm @ (a - centre) < 0:
                 nrm = -nrm
-            normals.append(np.arctan2(nrm[1], nrm[0]))
-        a0, a1 = normals
-        da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+            angles.append(np.arctan2(nrm[1], nrm[0]))
+        da = (angles[1] - angles[0] + np.pi) % (2 * np.pi) - np.pi
         for t in np.linspace(0.0, 1.0, per_corner):
-            ang = a0 + t * da
+            ang = angles[0] + t * da
             out.append(cur + d * np.array([np.cos(ang), np.sin(ang)]))
     return np.asarray(out)
 
@@ -200,24 +202,28 @@ class PushTExpert(DataPolicy):
     The T slides without friction and stops as soon as nothing pushes it (pymunk damping 0), so a push at
     outline point ``p`` with outward normal ``n`` moves it quasi-statically along ``f = -n`` and turns it by
     ``(p - com) x f / I``. Each candidate contact is scored by how well that motion matches the desired one
-    (toward the goal's centre of mass, and toward the goal angle); the pusher keeps a chosen contact (in
-    the T's body frame, so it follows the T) until a clearly better one appears or ``commit`` steps have
-    passed. To reach a contact it walks straight when the path is clear of the T (inflated by the pusher's
-    radius), otherwise around a circle about the T's centre of mass. Actions are relative PD targets:
-    ``a = clip((waypoint - agent) / 100, -1, 1)`` plus Gaussian noise of std ``noise``.
+    (toward the goal's centre of mass, and toward the goal angle), less a little for the walk to it;
+    the pusher keeps a chosen contact (in the T's body frame, so it follows the T) until a clearly better
+    one appears or ``commit`` steps have passed. It walks to a contact along the shortest path of a
+    visibility graph around the T (two rings of waypoints outside the T's convex hull, kept inside the
+    walls; the T inflated by the pusher's radius is the obstacle) and then pushes. Once the T is within
+    ``place_px`` / ``place_rad`` of the goal pose it walks to the goal's pusher position without touching
+    it. Actions are relative PD targets, ``a = clip((waypoint - agent) / 100, -1, 1)``, plus Gaussian noise
+    of std ``noise``.
     """
 
     name = "pusht"
 
     def __init__(self, noise: float = 0.1, push_depth: float = 20.0, max_move: float = 40.0,
-                 angle_weight: float = 1.0, commit: int = 12, switch_margin: float = 0.25,
-                 place_px: float = 8.0, place_rad: float = 0.15):
+                 angle_weight: float = 1.0, walk_cost: float = 0.002, commit: int = 12,
+                 switch_margin: float = 0.25, place_px: float = 8.0, place_rad: float = 0.15):
         from envs import pusht as P
         self._P = P
         self.noise = float(noise)
         self.push_depth = float(push_depth)
         self.max_move = float(max_move)
         self.angle_weight = float(angle_weight)
+        self.walk_cost = float(walk_cost)
         self.commit = int(commit)
         self.switch_margin = float(switch_margin)
         self.place_px, self.place_rad = float(place_px), float(place_rad)
@@ -225,12 +231,19 @@ class PushTExpert(DataPolicy):
         self.cog = np.asarray(P.BLOCK_COG, float)
         self.gyration = float(np.sqrt(P.BLOCK_MOMENT / P.BLOCK_MASS))
         self.pts, self.nrm = _tee_outline(7.5, self.r)
-        corners = np.array([[-60, 0], [60, 0], [60, 30], [15, 120], [-15, 120], [-60, 30]], float)
-        self.orbit_r = float(np.max(np.linalg.norm(corners - self.cog, axis=1))) + self.r + 10.0
-        self.ring = _offset_ring(corners, self.r + 12.0)
-        self.rects = [(u0 - self.r - 1, u1 + self.r + 1, v0 - self.r - 1, v1 + self.r + 1)
-                      for u0, u1, v0, v1 in (P.BAR_RECT, P.STEM_RECT)]
+        self.gap = 3.0  # pusher surface to T surface before a push
+        hull = np.array([[-60, 0], [60, 0], [60, 30], [15, 120], [-15, 120], [-60, 30]], float)
+        # The obstacle is each rectangle grown by the pusher's radius (square corners: conservative);
+        # the inner ring clears those corners (27 px > 15.5 sqrt 2), the outer one gives room near walls.
+        self.rects = (tuple(P.BAR_RECT), tuple(P.STEM_RECT))
+        self.margin = self.r + 0.5
+        self.nodes = np.concatenate([_offset_ring(hull, self.r + 12.0), _offset_ring(hull, self.r + 45.0)])
         self.lo, self.hi = 5.0 + self.r + 2.0, 506.0 - self.r - 2.0  # pusher targets inside the walls
+        # Visibility among nodes and from nodes to the contacts' approach points is fixed in the T's
+        # frame; only nodes moved inside the walls need a fresh look.
+        self.approach_b = self.pts + self.nrm * (self.r + self.gap)
+        self._nn_free = ~self._hits(self.nodes[:, None, :], self.nodes[None, :, :])
+        self._na_vis = ~self._hits(self.nodes[None, :, :], self.approach_b[:, None, :])
         self._contact: int | None = None
         self._held = 0
 
@@ -238,92 +251,148 @@ class PushTExpert(DataPolicy):
         self._contact, self._held = None, 0
 
     # -- geometry ---------------------------------------------------------------------------------
-    def _world(self, pos, rot, body):
-        return pos + body @ rot.T
+    @staticmethod
+    def _pose(state):
+        pos, theta = np.asarray(state[2:4], float), float(state[4])
+        return pos, _rot(theta)
 
-    def _blocked(self, pos, rot, a, b) -> bool:
-        """Whether the pusher's straight path a -> b (world) crosses the T inflated by its radius."""
-        ab, bb = (np.asarray([a, b]) - pos) @ rot  # world -> body
-        return any(_segment_hits_rect(ab, bb, rect) for rect in self.rects)
+    def _hits(self, a_body: np.ndarray, b_body: np.ndarray, margin: float | None = None) -> np.ndarray:
+        """Whether the pusher's straight paths ``a -> b`` (body coordinates) cross the T grown by ``margin``."""
+        m = self.margin if margin is None else margin
+        return _segments_hit_rects(a_body, b_body, np.asarray(self.rects) + np.array([-m, m, -m, m]))
 
-    def scores(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """How well a push at each candidate contact moves the T toward ``goal`` (higher is better)."""
-        pos, theta = state[2:4], float(state[4])
-        rot = _rot(theta)
+    def _agent_margin(self, ab: np.ndarray) -> float:
+        """The obstacle margin for walks starting at the pusher (body ``ab``).
+
+        A pusher in contact sits inside the T grown by its full radius; its own walks are checked against
+        the T grown only as far as the pusher's current clearance, so it can leave but not pass through.
+        """
+        clear = min(max(u0 - ab[0], ab[0] - u1, v0 - ab[1], ab[1] - v1) for u0, u1, v0, v1 in self.rects)
+        return float(np.clip(clear - 0.5, 0.0, self.margin))
+
+    def _plan(self, agent, pos, rot):
+        """Shortest walking distances from the pusher to the graph nodes (a dense visibility graph).
+
+        Returns the nodes (world), their body coordinates, distances and each node's first hop from the
+        pusher (as a node index, -1 for a direct walk).
+        """
+        raw = pos + self.nodes @ rot.T
+        nodes = np.clip(raw, self.lo, self.hi)
+        moved = np.flatnonzero(np.any(nodes != raw, axis=1))
+        nb = self.nodes.copy()
+        nb[moved] = (nodes[moved] - pos) @ rot
+        ab = (agent - pos) @ rot
+        m = len(nodes)
+        free = self._nn_free.copy()
+        if len(moved):
+            rows = ~self._hits(nb[moved][:, None, :], nb[None, :, :])
+            free[moved, :] = rows
+            free[:, moved] = rows.T
+        length = np.linalg.norm(nodes[:, None, :] - nodes[None, :, :], axis=-1)
+        edge = np.where(free, length, np.inf)
+        direct = ~self._hits(ab[None, :], nb, self._agent_margin(ab))
+        dist = np.where(direct, np.linalg.norm(nodes - agent, axis=1), np.inf)
+        first = np.where(direct, np.arange(m), -1)
+        for _ in range(m):  # Bellman-Ford relaxation, all nodes at once
+            via = dist[:, None] + edge
+            k = np.argmin(via, axis=0)
+            cand = via[k, np.arange(m)]
+            better = cand < dist - 1e-9
+            if not better.any():
+                break
+            dist = np.where(better, cand, dist)
+            first = np.where(better, first[k], first)
+        return nodes, nb, dist, first, moved
+
+    def _route(self, agent, dests, pos, rot, plan, approaches: bool = False):
+        """Walking distance to each destination, whether it is in plain view, and the last node before it.
+
+        ``approaches`` says that ``dests`` are the contacts' approach points (cached visibility).
+        """
+        nodes, nb, dist, first, moved = plan
+        dests = np.atleast_2d(dests)
+        db = self.approach_b if approaches else (dests - pos) @ rot
+        ab = (agent - pos) @ rot
+        direct = ~self._hits(ab[None, :], db, self._agent_margin(ab))
+        if approaches:
+            vis = self._na_vis.copy()
+            if len(moved):
+                vis[:, moved] = ~self._hits(nb[moved][None, :, :], db[:, None, :])
+        else:
+            vis = ~self._hits(nb[None, :, :], db[:, None, :])  # (dest, node)
+        via = np.where(vis, dist[None, :] + np.linalg.norm(dests[:, None, :] - nodes[None, :, :], axis=-1),
+                       np.inf)
+        best = np.argmin(via, axis=1)
+        cost = np.where(direct, np.linalg.norm(dests - agent, axis=1), via[np.arange(len(dests)), best])
+        return cost, direct, best
+
+    def _walk(self, agent, dest, pos, rot, plan):
+        """The next point on the shortest walk to ``dest`` (``dest`` itself when in plain view)."""
+        cost, direct, best = self._route(agent, dest, pos, rot, plan)
+        if direct[0]:
+            return np.asarray(dest, float)
+        nodes, _, dist, first, _ = plan
+        if not np.isfinite(cost[0]) or first[best[0]] < 0:  # no way round: step away from the T
+            rel = agent - (pos + rot @ self.cog)
+            return agent + rel / max(float(np.linalg.norm(rel)), 1e-6) * self.max_move
+        return nodes[first[best[0]]]
+
+    def scores(self, state: np.ndarray, goal: np.ndarray, walk: np.ndarray | None = None) -> np.ndarray:
+        """How well a push at each candidate contact moves the T toward ``goal`` (higher is better).
+
+        ``walk`` (px per candidate) is the pusher's walking distance to each contact; unreachable
+        contacts and contacts whose approach lies outside the walls score ``-inf``.
+        """
+        pos, rot = self._pose(state)
         com = pos + rot @ self.cog
         goal_com = goal[2:4] + _rot(float(goal[4])) @ self.cog
         e = goal_com - com
         v_des = e / max(float(np.linalg.norm(e)), 40.0)
-        e_ang = float(self._P.wrap_angle(goal[4] - theta))
+        e_ang = float(self._P.wrap_angle(goal[4] - state[4]))
         w_des = float(np.clip(e_ang / 0.5, -1.0, 1.0))
-        p = self._world(pos, rot, self.pts)
+        p = pos + self.pts @ rot.T
         f = -(self.nrm @ rot.T)
         score = f @ v_des + self.angle_weight * w_des * _cross(p - com, f) / self.gyration
-        approach = p - f * (self.r + 3.0)
+        approach = p - f * (self.r + self.gap)
         outside = np.any((approach < self.lo) | (approach > self.hi), axis=1)
+        if walk is not None:
+            score = score - self.walk_cost * np.where(np.isfinite(walk), walk, 0.0)
+            outside |= ~np.isfinite(walk)
         return np.where(outside, -np.inf, score)
 
     # -- control ----------------------------------------------------------------------------------
     def waypoint(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Where the noise-free pusher wants to be after this step (px)."""
-        agent, pos, theta = state[0:2], state[2:4], float(state[4])
-        rot = _rot(theta)
+        state, goal = np.asarray(state, float), np.asarray(goal, float)
+        agent = state[0:2]
+        pos, rot = self._pose(state)
         com = pos + rot @ self.cog
-        goal_rot = _rot(float(goal[4]))
-        goal_com = goal[2:4] + goal_rot @ self.cog
+        goal_com = goal[2:4] + _rot(float(goal[4])) @ self.cog
         placed = (np.linalg.norm(goal_com - com) < self.place_px
-                  and abs(float(self._P.wrap_angle(goal[4] - theta))) < self.place_rad)
+                  and abs(float(self._P.wrap_angle(goal[4] - state[4]))) < self.place_rad)
+        plan = self._plan(agent, pos, rot)
         if placed:
             # The T is in place: bring the pusher to the goal's pusher position without touching it.
             self._contact = None
-            target = self._navigate(agent, goal[0:2], pos, rot, com)
+            target = self._walk(agent, np.clip(goal[0:2], self.lo, self.hi), pos, rot, plan)
         else:
-            target = self._push_target(state, goal, agent, pos, rot, com)
+            target = self._push_target(state, goal, agent, pos, rot, plan)
         move = target - agent
         n = float(np.linalg.norm(move))
         if n > self.max_move:
             move = move * (self.max_move / n)
         return np.clip(agent + move, self.lo, self.hi)
 
-    def _navigate(self, agent, dest, pos, rot, com) -> np.ndarray:
-        """The next pusher target on the way to ``dest``: straight if clear of the T, else around it.
-
-        Around means along a ring of waypoints just outside the T's convex hull (consecutive ring points
-        always see each other), in the direction whose ring points stay inside the walls and whose path is
-        shorter, skipping ahead to the farthest ring point in plain view.
-        """
-        if not self._blocked(pos, rot, agent, dest):
-            return dest
-        raw = self._world(pos, rot, self.ring)
-        ring = np.clip(raw, self.lo, self.hi)
-        bad = np.any(np.abs(ring - raw) > 1e-9, axis=1)
-        free_a = np.array([not self._blocked(pos, rot, agent, q) for q in ring])
-        free_d = np.array([not self._blocked(pos, rot, q, dest) for q in ring])
-        if not free_a.any() or not free_d.any():  # wedged against the T: step away from its centre
-            rel = agent - com
-            return com + rel / max(float(np.linalg.norm(rel)), 1e-6) * self.orbit_r
-        dist_a = np.where(free_a, np.linalg.norm(ring - agent, axis=1), np.inf)
-        dist_d = np.where(free_d, np.linalg.norm(ring - dest, axis=1), np.inf)
-        i, j, m = int(np.argmin(dist_a)), int(np.argmin(dist_d)), len(ring)
-        best_path, best_cost = None, np.inf
-        for direction in (1, -1):
-            path = [(i + direction * k) % m for k in range((direction * (j - i)) % m + 1)]
-            pts = ring[path]
-            hops = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() if len(path) > 1 else 0.0
-            blocked = sum(self._blocked(pos, rot, pts[k], pts[k + 1]) for k in range(len(path) - 1))
-            cost = hops + 1000.0 * (int(bad[path].sum()) + blocked)
-            if cost < best_cost:
-                best_path, best_cost = path, cost
-        target = ring[best_path[0]]
-        for k in best_path[1:]:
-            if not free_a[k]:
-                break
-            target = ring[k]
-        return target
-
-    def _push_target(self, state, goal, agent, pos, rot, com) -> np.ndarray:
+    def _push_target(self, state, goal, agent, pos, rot, plan) -> np.ndarray:
         """Choose (or keep) a contact and return the pusher's next target for it."""
-        s = self.scores(state, goal)
+        p = pos + self.pts @ rot.T
+        f = -(self.nrm @ rot.T)
+        approach = p - f * (self.r + self.gap)
+        touching = np.minimum(np.linalg.norm(agent - approach, axis=1),
+                              np.linalg.norm(agent - (p - f * self.r), axis=1) - 4.0) < 8.0
+        walk, _, _ = self._route(agent, approach, pos, rot, plan, approaches=True)
+        walk = np.where(touching, 0.0, walk)
+        s = self.scores(state, goal, walk)
         best = int(np.argmax(s))
         c = self._contact
         keep = (c is not None and self._held < self.commit and np.isfinite(s[c])
@@ -333,12 +402,9 @@ class PushTExpert(DataPolicy):
                 self._held = 0
             c = self._contact = best
         self._held += 1
-        p = self._world(pos, rot, self.pts[c])
-        f = -(rot @ self.nrm[c])
-        approach = p - f * (self.r + 3.0)
-        if np.linalg.norm(agent - approach) < 8.0 or np.linalg.norm(agent - (p - f * self.r)) < 12.0:
-            return p - f * self.r + f * self.push_depth  # in contact: push along f through the contact
-        return self._navigate(agent, approach, pos, rot, com)
+        if touching[c]:
+            return p[c] - f[c] * self.r + f[c] * self.push_depth  # push along f through the contact
+        return self._walk(agent, approach[c], pos, rot, plan)
 
     def act(self, scene, rng) -> np.ndarray:
         state = scene.get_state()
@@ -440,6 +506,11 @@ class CubeOracle(DataPolicy):
             oracle.reset(None, info)
 
     def reset(self, scene, rng) -> None:
+        import mujoco
+        # ogbench computes contact forces (the oracles' ``gripper_contact``) after each step only; a state
+        # just written by ``reset_to`` would otherwise show the forces of whatever ran before it. This
+        # writes derived quantities only, never the state.
+        mujoco.mj_rnePostConstraint(scene.env.model, scene.env.data)
         self.replans = 0
         self._restart(scene, rng)
         if self.kind == "markov":

@@ -29,18 +29,51 @@ def _cmd_render(args) -> None:
 
 
 def _cmd_stats(args) -> None:
+    from pathlib import Path
+
     from torchrl_pcjepa.env import ENV_NAMES, make_env
     from torchrl_pcjepa.scanstats import format_table, scene_scan_stats
 
-    names = ENV_NAMES if args.target == "all" else [args.target]
     if args.target not in ENV_NAMES and args.target != "all":
-        raise SystemExit(f"pcjepa stats: {args.target!r} is not a scene ({', '.join(ENV_NAMES)}) "
-                         "or 'all'")
+        if not Path(args.target).exists():
+            raise ValueError(f"{args.target!r} is neither a scene ({', '.join(ENV_NAMES)}, all) nor "
+                             "a dataset folder")
+        from torchrl_pcjepa.data.dataset import open_dataset
+        from torchrl_pcjepa.scanstats import dataset_scan_stats, format_dataset_table
+
+        print(format_dataset_table(*dataset_scan_stats(open_dataset(args.target), args.frames)))
+        return
+    names = ENV_NAMES if args.target == "all" else [args.target]
     rows = []
     for name in names:
         env = make_env(name)
         rows.append(scene_scan_stats(env.scene, env.sensor, frames=args.frames, seed=args.seed))
     print(format_table(rows))
+
+
+def _cmd_collect(args) -> None:
+    from torchrl_pcjepa.data.collect import collect
+
+    ds = collect(args.env, args.episodes, args.out, seed=args.seed, workers=args.workers,
+                 max_steps=args.max_steps)
+    reached = [ok for _, _, ok in ds.meta.episodes]
+    print(f"wrote {len(ds)} frames in {len(reached)} episodes to {args.out}; "
+          f"{100 * sum(reached) / len(reached):.0f} % reached their goal; "
+          f"{_bytes_per_frame(ds):,.0f} bytes per frame")
+
+
+def _cmd_resense(args) -> None:
+    from torchrl_pcjepa.data.resense import resense
+
+    ds = resense(args.input, args.env, args.out, workers=args.workers)
+    print(f"re-sensed {len(ds)} frames of {len(ds.meta.episodes)} episodes into {args.out}")
+
+
+def _bytes_per_frame(ds) -> float:
+    from pathlib import Path
+
+    size = sum(p.stat().st_size for p in Path(ds.folder, "frames").glob("**/*.memmap"))
+    return size / ds.meta.capacity
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,10 +89,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_render)
 
     s = sub.add_parser("stats", help="ground share, moving returns and misses per frame")
-    s.add_argument("target", help="a scene name or 'all'")
-    s.add_argument("--frames", type=int, default=300)
+    s.add_argument("target", help="a scene name, 'all', or a dataset folder")
+    s.add_argument("--frames", type=int, default=300, help="frames to scan (up to, for a dataset)")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=_cmd_stats)
+
+    c = sub.add_parser("collect", help="record episodes of a scene's data policy into a dataset folder")
+    c.add_argument("env")
+    c.add_argument("--episodes", type=int, required=True)
+    c.add_argument("--out", required=True)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--workers", type=int, default=2, help="processes (MuJoCo ray casting holds the GIL)")
+    c.add_argument("--max-steps", type=int, default=None, help="episode cap (default: the scene's)")
+    c.set_defaults(func=_cmd_collect)
+
+    rs = sub.add_parser("resense", help="cast the sensor on every recorded state of a dataset or HDF5 file")
+    rs.add_argument("input", help="a dataset folder or a stable-worldmodel HDF5 file")
+    rs.add_argument("--env", required=True)
+    rs.add_argument("--out", required=True)
+    rs.add_argument("--workers", type=int, default=2)
+    rs.set_defaults(func=_cmd_resense)
     return p
 
 

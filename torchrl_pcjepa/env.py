@@ -31,6 +31,8 @@ class PointCloudEnv(EnvBase):
         scene: the simulator.
         sensor: the range sensor; by default the scene's mount at 100×100.
         max_episode_steps: truncation cap; the scene's default if None.
+        ranges: also emit ``ranges`` (N,) float32, the per-ray range (-1 for misses), from which
+            ``direction × range`` rebuilds the cloud exactly (what datasets store).
 
     Examples:
         >>> env = make_env("tworoom")
@@ -46,7 +48,8 @@ class PointCloudEnv(EnvBase):
     _supports_set_state = True
 
     def __init__(self, scene: Scene, sensor: RangeSensor | None = None,
-                 max_episode_steps: int | None = None, seed: int | None = None) -> None:
+                 max_episode_steps: int | None = None, seed: int | None = None,
+                 ranges: bool = False) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         self.scene = scene
         self.sensor = sensor if sensor is not None else RangeSensor(scene.model, scene.mount)
@@ -69,6 +72,9 @@ class PointCloudEnv(EnvBase):
             terminated=Categorical(2, shape=(1,), dtype=torch.bool),
             truncated=Categorical(2, shape=(1,), dtype=torch.bool),
         )
+        self.emit_ranges = ranges
+        if ranges:
+            self.observation_spec["ranges"] = Unbounded(shape=(n,), dtype=torch.float32)
         self._rng = np.random.default_rng(seed)
         self._steps = 0
         self._goal_cloud = torch.empty(0)
@@ -88,8 +94,11 @@ class PointCloudEnv(EnvBase):
 
     def _observe(self) -> dict:
         state = self.scene.get_state()
+        dist = self.sensor.cast(self.scene.pose(state)).dist
+        extra = {"ranges": torch.from_numpy(dist.astype(np.float32))} if self.emit_ranges else {}
         return {
-            "point_cloud": self.cloud_of(state),
+            **extra,
+            "point_cloud": torch.from_numpy(self.sensor.to_points(dist)),
             "state": torch.from_numpy(state),
             "target": torch.from_numpy(self.target_of(state)),
             "goal_state": torch.from_numpy(self.scene.goal_state.copy()),
@@ -135,7 +144,8 @@ class PointCloudEnv(EnvBase):
 
 
 def make_env(name: str, *, width: int = 100, height: int = 100, max_episode_steps: int | None = None,
-             seed: int | None = None, scene_kwargs: dict | None = None, **sensor_kwargs) -> PointCloudEnv:
+             seed: int | None = None, ranges: bool = False, scene_kwargs: dict | None = None,
+             **sensor_kwargs) -> PointCloudEnv:
     """Build a point-cloud env by name: ``tworoom``, ``pusht``, ``reacher`` or ``cube``.
 
     ``width``/``height`` set the ray grid, ``sensor_kwargs`` go to :class:`RangeSensor` (``mount``,
@@ -151,4 +161,4 @@ def make_env(name: str, *, width: int = 100, height: int = 100, max_episode_step
     scene = make_scene(name, **(scene_kwargs or {}))
     mount = sensor_kwargs.pop("mount", scene.mount)
     sensor = RangeSensor(scene.model, mount, width=width, height=height, **sensor_kwargs)
-    return PointCloudEnv(scene, sensor, max_episode_steps=max_episode_steps, seed=seed)
+    return PointCloudEnv(scene, sensor, max_episode_steps=max_episode_steps, seed=seed, ranges=ranges)

@@ -10,7 +10,8 @@ from tqdm.auto import tqdm
 from envs import Scene
 from torchrl_pcjepa.sensor import RangeSensor
 
-__all__ = ["ScanStats", "PAPER_TABLE1", "frame_shares", "scene_scan_stats", "format_table"]
+__all__ = ["ScanStats", "PAPER_TABLE1", "frame_shares", "scene_scan_stats", "dataset_scan_stats",
+           "format_table", "format_dataset_table"]
 
 # Paper Table 1: ground share %, moving returns %, misses per frame.
 PAPER_TABLE1 = {
@@ -61,6 +62,41 @@ def scene_scan_stats(scene: Scene, sensor: RangeSensor, frames: int = 300, seed:
                                  sensor.moving))
     g, m, miss = np.asarray(rows).mean(0)
     return ScanStats(scene.name, frames, g, m, miss)
+
+
+def dataset_scan_stats(ds, max_frames: int = 2000) -> tuple[ScanStats, dict]:
+    """Table 1 for a dataset folder: scan statistics over evenly spaced frames, and episode counts.
+
+    A recorded range image holds no geom ids, but the sensor's static scan does: a return nearer
+    than the static scene's along its ray lies on a moving entity, any other lies on the static
+    geom the ray meets, ground or not.
+    """
+    from envs import make_scene
+
+    scene = make_scene(ds.scene)
+    sensor = ds.sensor(scene.model)
+    static_dist, static_geom = sensor.static_scan()
+    is_ground = np.isin(static_geom, scene.ground_geoms)
+    rows = np.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().astype(int)
+    ranges = ds.frames["ranges"][rows].numpy().astype(np.float64)
+    hit = ranges >= 0
+    moving = hit & ((static_dist < 0) | (ranges < static_dist - 1e-4))
+    ground = hit & ~moving & is_ground
+    n_hit = np.maximum(hit.sum(1), 1)
+    stats = ScanStats(ds.scene, len(rows), float(np.mean(ground.sum(1) / n_hit)),
+                      float(np.mean(moving.sum(1) / n_hit)), float(np.mean((~hit).sum(1))))
+    lengths = [n for _, n, _ in ds.meta.episodes]
+    done = [ok for _, _, ok in ds.meta.episodes if ok is not None]
+    counts = {"episodes": len(lengths), "frames": len(ds), "length": f"{min(lengths)}-{max(lengths)}",
+              "reached goal": f"{100 * np.mean(done):.0f} %" if done else "n/a"}
+    return stats, counts
+
+
+def format_dataset_table(stats: ScanStats, counts: dict) -> str:
+    """Markdown: the dataset's episodes and frames, then its scan statistics beside the paper's."""
+    head = "| " + " | ".join(counts) + " |\n|" + "---|" * len(counts) + "\n| " + \
+        " | ".join(str(v) for v in counts.values()) + " |"
+    return head + "\n\n" + format_table([stats])
 
 
 def format_table(stats: list[ScanStats]) -> str:

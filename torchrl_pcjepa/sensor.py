@@ -95,6 +95,7 @@ class RangeSensor:
         if not mount.max_range > 0:
             raise ValueError(f"sensor max_range must be positive, got {mount.max_range}")
         self.width, self.height, self.max_range = int(width), int(height), float(mount.max_range)
+        self.mount, self.geomgroup, self.min_alpha = mount, tuple(geomgroup), float(min_alpha)
         self.exclude_body = -1
         fovy = mount.fovy_deg
         if mount.camera is not None:
@@ -189,6 +190,11 @@ class RangeSensor:
                         ms.right, ms.first, ms.count, ms.tris, best, geom)
             dist = np.where(geom >= 0, best, -1.0)
         return ScanResult(dist, geom)
+
+    def static_scan(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the cached static-scene ``(dist, geom)`` per ray: what the sensor sees with no
+        moving entity in the way."""
+        return self._static.dist.copy(), self._static.geom.copy()
 
     def cast_plain(self, data: mujoco.MjData) -> ScanResult:
         """The same scan as :meth:`cast` by one plain ``mj_multiRay`` over all rays (the reference)."""

@@ -1,0 +1,297 @@
+"""Dataset folders: one row per frame in a memory-mapped TensorDict, read through TorchRL's replay buffer.
+
+A folder holds ``meta.json`` (scene, sensor, episodes, action statistics, format version) and
+``frames/`` (a memory-mapped TensorDict preallocated for the planned rows). A frame stores the ray
+ranges rather than the cloud: the sensor is fixed, so ``direction × range`` rebuilds the float32 cloud
+bit for bit at a third of the bytes. Rows are written before ``meta.json`` is atomically replaced, so
+a killed writer leaves at most rows past ``meta["rows"]``, which the next writer overwrites.
+
+Row keys: ``episode``, ``step``, ``state``, ``action`` (the action taken at this frame, zeros on the
+last one), ``ranges``, ``target``, ``goal_state``, ``is_first``, ``is_last``, ``terminated``
+(success), ``truncated``, and for re-sensed files the source columns under ``source``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
+
+from envs import Mount
+from torchrl_pcjepa.sensor import SENTINEL, RangeSensor
+
+__all__ = ["FORMAT", "VERSION", "DatasetError", "SensorConfig", "DatasetWriter", "Dataset",
+           "open_dataset", "ranges_to_cloud"]
+
+FORMAT = "torchrl-pcjepa-dataset"
+VERSION = 1
+META = "meta.json"
+FRAMES = "frames"
+
+
+class DatasetError(ValueError):
+    """A folder that is not, or no longer, a readable dataset."""
+
+
+@dataclass
+class SensorConfig:
+    """What it takes to rebuild the sensor a dataset was cast with."""
+
+    width: int
+    height: int
+    mount: dict
+    geomgroup: list
+    min_alpha: float
+    directions_sha1: str = ""
+
+    @classmethod
+    def of(cls, sensor: RangeSensor) -> "SensorConfig":
+        return cls(sensor.width, sensor.height, asdict(sensor.mount), [int(g) for g in sensor.geomgroup],
+                   float(sensor.min_alpha), _sha1(sensor.directions_sensor))
+
+    def build(self, model) -> RangeSensor:
+        mount = Mount(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.mount.items()})
+        return RangeSensor(model, mount, self.width, self.height, tuple(self.geomgroup), self.min_alpha)
+
+
+def _sha1(a: np.ndarray) -> str:
+    return hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def ranges_to_cloud(ranges: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """``(..., N)`` float32 ranges and ``(N, 3)`` sensor-frame directions → ``(..., N, 3)`` clouds.
+
+    The same float32 product as :meth:`RangeSensor.to_points`, so the env's cloud is reproduced exactly.
+    """
+    cloud = directions * ranges.unsqueeze(-1)
+    return torch.where((ranges < 0).unsqueeze(-1), torch.full_like(cloud, SENTINEL), cloud)
+
+
+def row_template(state_dim: int, action_dim: int, target_dim: int, num_rays: int,
+                 rows: int, source: TensorDict | None = None) -> TensorDict:
+    """An all-zero TensorDict of ``rows`` frames with the dataset's row keys."""
+    td = TensorDict({
+        "episode": torch.zeros(rows, dtype=torch.int64),
+        "step": torch.zeros(rows, dtype=torch.int64),
+        "state": torch.zeros(rows, state_dim, dtype=torch.float64),
+        "goal_state": torch.zeros(rows, state_dim, dtype=torch.float64),
+        "action": torch.zeros(rows, action_dim, dtype=torch.float32),
+        "ranges": torch.zeros(rows, num_rays, dtype=torch.float32),
+        "target": torch.zeros(rows, target_dim, dtype=torch.float32),
+        "is_first": torch.zeros(rows, dtype=torch.bool),
+        "is_last": torch.zeros(rows, dtype=torch.bool),
+        "terminated": torch.zeros(rows, dtype=torch.bool),
+        "truncated": torch.zeros(rows, dtype=torch.bool),
+    }, [rows])
+    if source is not None:
+        td["source"] = source
+    return td
+
+
+@dataclass
+class Meta:
+    """The contents of ``meta.json``."""
+
+    scene: str
+    sensor: dict
+    state_dim: int
+    action_dim: int
+    target_dim: int
+    num_rays: int
+    capacity: int
+    planned_episodes: int
+    origin: str
+    rows: int = 0
+    episodes: list = field(default_factory=list)  # [start row, frames, success]
+    action_mean: list | None = None
+    action_std: list | None = None
+    complete: bool = False
+    extra: dict = field(default_factory=dict)
+    format: str = FORMAT
+    version: int = VERSION
+
+    def write(self, folder: Path) -> None:
+        tmp = folder / (META + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(asdict(self), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, folder / META)
+
+    @classmethod
+    def read(cls, folder: Path) -> "Meta":
+        path = folder / META
+        if not folder.is_dir():
+            raise DatasetError(f"{folder} is not a dataset folder: it does not exist")
+        if not path.exists():
+            raise DatasetError(f"{folder} is not a dataset folder: it has no {META}")
+        try:
+            raw = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{path} is truncated or corrupt: {err}") from None
+        if raw.get("format") != FORMAT:
+            raise DatasetError(f"{folder} holds a foreign format {raw.get('format')!r}, not {FORMAT!r}")
+        if raw.get("version") != VERSION:
+            raise DatasetError(f"{folder} has format version {raw.get('version')}, this library "
+                               f"reads version {VERSION}")
+        return cls(**raw)
+
+
+class DatasetWriter:
+    """Creates a dataset folder, or reopens an unfinished one, and appends whole episodes.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_pcjepa import make_env
+        >>> env = make_env("tworoom")
+        >>> w = DatasetWriter.create(tempfile.mkdtemp() + "/d", env, planned_episodes=1, capacity=3,
+        ...                          origin="example")
+        >>> w.rows
+        0
+    """
+
+    def __init__(self, folder: Path, meta: Meta, frames: TensorDict) -> None:
+        self.folder, self.meta, self.frames = folder, meta, frames
+
+    @property
+    def rows(self) -> int:
+        return self.meta.rows
+
+    @property
+    def episodes_done(self) -> int:
+        return len(self.meta.episodes)
+
+    @classmethod
+    def create(cls, folder, env, planned_episodes: int, capacity: int, origin: str,
+               extra: dict | None = None, source: TensorDict | None = None) -> "DatasetWriter":
+        """Start a dataset for ``planned_episodes`` episodes in at most ``capacity`` rows, or resume
+        the unfinished one already in ``folder`` if it was started with the same settings.
+
+        ``source`` is one row of extra columns (kept under ``source``) that every row will carry."""
+        folder = Path(folder)
+        sensor_cfg = asdict(SensorConfig.of(env.sensor))
+        if (folder / META).exists():
+            meta = Meta.read(folder)
+            mismatch = {k: (getattr(meta, k), v) for k, v in
+                        (("scene", env.scene.name), ("planned_episodes", planned_episodes),
+                         ("origin", origin), ("sensor", sensor_cfg)) if getattr(meta, k) != v}
+            if mismatch:
+                raise DatasetError(f"{folder} holds a different dataset; differing settings "
+                                   f"(stored, requested): {mismatch}")
+            return cls(folder, meta, _open_frames(folder, meta))
+        if folder.exists() and any(folder.iterdir()):
+            raise DatasetError(f"{folder} is not empty and is not a dataset folder; choose another --out")
+        folder.mkdir(parents=True, exist_ok=True)
+        scene = env.scene
+        meta = Meta(scene.name, sensor_cfg, scene.state_dim, scene.action_dim, scene.target_dim,
+                    env.sensor.num_rays, capacity, planned_episodes, origin, extra=extra or {})
+        template = row_template(meta.state_dim, meta.action_dim, meta.target_dim, meta.num_rays,
+                                capacity, None if source is None else source[:1].expand(capacity))
+        frames = template.memmap_like(str(folder / FRAMES))
+        meta.write(folder)
+        return cls(folder, meta, frames)
+
+    def append(self, episode: TensorDict, success: bool | None) -> None:
+        """Write one whole episode (a TensorDict of its frames) and record it."""
+        n = episode.shape[0]
+        start = self.meta.rows
+        if start + n > self.meta.capacity:
+            raise DatasetError(f"episode of {n} frames does not fit: {self.meta.capacity - start} rows left")
+        self.frames[start:start + n] = episode
+        self.meta.rows = start + n
+        self.meta.episodes.append([start, n, None if success is None else bool(success)])
+        self.meta.write(self.folder)
+
+    def finalize(self) -> "Dataset":
+        """Compute the action statistics, mark the dataset complete and return it opened."""
+        actions = self.frames["action"][: self.meta.rows][~self.frames["is_last"][: self.meta.rows]]
+        if actions.shape[0] == 0:
+            raise DatasetError(f"{self.folder}: no actions recorded")
+        self.meta.action_mean = actions.double().mean(0).tolist()
+        self.meta.action_std = actions.double().std(0).clamp_min(1e-6).tolist()
+        self.meta.complete = True
+        self.meta.write(self.folder)
+        return open_dataset(self.folder)
+
+
+def _open_frames(folder: Path, meta: Meta) -> TensorDict:
+    path = folder / FRAMES
+    if not (path / "meta.json").exists():
+        raise DatasetError(f"{folder} is truncated: {FRAMES}/ is missing")
+    try:
+        frames = TensorDict.load_memmap(str(path))
+    except Exception as err:  # a missing or cut memmap file
+        raise DatasetError(f"{folder} is truncated: cannot map {FRAMES}/ ({err})") from None
+    if frames.shape[0] != meta.capacity or meta.rows > meta.capacity:
+        raise DatasetError(f"{folder} is truncated: {frames.shape[0]} rows mapped, "
+                           f"{meta.capacity} expected")
+    return frames
+
+
+class Dataset:
+    """A finished dataset folder: metadata, memory-mapped frames, and a TorchRL replay buffer.
+
+    Examples:
+        >>> ds = open_dataset("data/tworoom")              # doctest: +SKIP
+        >>> ds.replay_buffer(batch_size=32).sample()["ranges"].shape   # doctest: +SKIP
+        torch.Size([32, 10000])
+    """
+
+    def __init__(self, folder: Path, meta: Meta, frames: TensorDict) -> None:
+        self.folder, self.meta = folder, meta
+        self.frames = frames[: meta.rows]
+
+    def __len__(self) -> int:
+        return self.meta.rows
+
+    @property
+    def scene(self) -> str:
+        return self.meta.scene
+
+    @property
+    def episode_bounds(self) -> torch.Tensor:
+        """``(E, 2)`` start row and frame count of each episode."""
+        return torch.tensor([[s, n] for s, n, _ in self.meta.episodes], dtype=torch.int64)
+
+    def replay_buffer(self, **kwargs) -> TensorDictReplayBuffer:
+        """The frames as a ``TensorDictReplayBuffer`` over the memory-mapped storage (no copy)."""
+        return TensorDictReplayBuffer(storage=TensorStorage(self.frames), **kwargs)
+
+    def sensor(self, model) -> RangeSensor:
+        """Rebuild the dataset's sensor on a scene model and check it casts the same rays."""
+        cfg = SensorConfig(**self.meta.sensor)
+        sensor = cfg.build(model)
+        if _sha1(sensor.directions_sensor) != cfg.directions_sha1:
+            raise DatasetError(f"{self.folder}: the rebuilt sensor's rays differ from the recorded ones")
+        return sensor
+
+    def directions(self) -> torch.Tensor:
+        """Sensor-frame ray directions ``(N, 3)``, rebuilt from the sensor configuration."""
+        from envs import make_scene
+
+        return torch.from_numpy(self.sensor(make_scene(self.scene).model).directions_sensor)
+
+    def check_scene(self, name: str) -> None:
+        """Refuse use with another scene than the one recorded."""
+        if name != self.scene:
+            raise DatasetError(f"{self.folder} was recorded on scene {self.scene!r}, not {name!r}")
+
+
+def open_dataset(folder) -> Dataset:
+    """Open a finished dataset folder, with clear errors for empty, foreign, truncated or unfinished ones."""
+    folder = Path(folder)
+    meta = Meta.read(folder)
+    frames = _open_frames(folder, meta)
+    if not meta.complete:
+        raise DatasetError(f"{folder} is unfinished ({len(meta.episodes)} of {meta.planned_episodes} "
+                           "episodes); run the same command again to resume it")
+    if meta.rows == 0:
+        raise DatasetError(f"{folder} is empty: it holds no frames")
+    return Dataset(folder, meta, frames)

@@ -1,0 +1,181 @@
+"""Re-sensing: write each recorded state onto its scene and cast the sensor, without stepping physics.
+
+Inputs are our own dataset folders and stable-worldmodel HDF5 files (``ep_len``, ``ep_offset``,
+``action`` and per scene ``pos_agent``/``pos_target`` for Two-Room, ``state`` for Push-T, ``qpos``/
+``qvel`` for Reacher and Cube). The output is a dataset folder row-aligned with the input that keeps
+every source column (HDF5 columns under ``source``) beside the new ranges and targets (paper §3.1).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from torchrl_pcjepa.data.dataset import DatasetError, DatasetWriter, open_dataset, row_template
+
+__all__ = ["HDF5_STATE_COLUMNS", "read_hdf5", "resense", "replay_mismatch"]
+
+# Columns an HDF5 file must hold per scene, and how they make our state layout (SPEC §1).
+HDF5_STATE_COLUMNS = {
+    "tworoom": ("pos_agent",),
+    "pusht": ("state",),
+    "reacher": ("qpos", "qvel"),
+    "cube": ("qpos", "qvel"),
+}
+_WORKER: dict = {}
+
+
+def _hdf5_states(name: str, cols: dict) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(state (N, S), goal_state (N, S) or None)`` from an HDF5 file's columns."""
+    if name == "tworoom":
+        return cols["pos_agent"], cols.get("pos_target")
+    if name == "pusht":
+        s = cols["state"]
+        if s.shape[1] == 5:  # positions and angle only: the agent velocity does not change a scan
+            s = np.concatenate([s, np.zeros((len(s), 2))], 1)
+        return s, None
+    return np.concatenate([cols["qpos"], cols["qvel"]], 1), None
+
+
+def read_hdf5(path, name: str) -> tuple[dict, np.ndarray, np.ndarray]:
+    """All row columns of a stable-worldmodel HDF5 file, with its episode offsets and lengths."""
+    import h5py
+
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(f"{path} is not a readable HDF5 file ({err})") from None
+    with f:
+        needed = ("ep_len", "ep_offset", "action") + HDF5_STATE_COLUMNS[name]
+        missing = [c for c in needed if c not in f]
+        if missing:
+            raise DatasetError(f"{path} lacks the column(s) {missing} needed for scene {name!r}; "
+                               f"it has {sorted(f.keys())}")
+        lengths, offsets = np.asarray(f["ep_len"], np.int64), np.asarray(f["ep_offset"], np.int64)
+        rows = len(f["action"])
+        cols = {}
+
+        def grab(key, obj):
+            if isinstance(obj, h5py.Dataset) and obj.shape and obj.shape[0] == rows:
+                cols[key] = np.asarray(obj)
+
+        f.visititems(grab)
+    if (offsets + lengths).max() > rows or (np.diff(offsets) < 0).any():
+        raise DatasetError(f"{path}: ep_offset/ep_len do not index the {rows} rows in order")
+    return cols, offsets, lengths
+
+
+def _worker(name: str, sensor_cfg: dict):
+    if name not in _WORKER:
+        from envs import make_scene
+        from torchrl_pcjepa.data.dataset import SensorConfig
+        from torchrl_pcjepa.env import PointCloudEnv
+
+        scene = make_scene(name)
+        _WORKER[name] = PointCloudEnv(scene, SensorConfig(**sensor_cfg).build(scene.model))
+    return _WORKER[name]
+
+
+def _sense(name: str, sensor_cfg: dict, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ranges and targets of a block of states (run in a worker)."""
+    env = _worker(name, sensor_cfg)
+    ranges = np.empty((len(states), env.sensor.num_rays), np.float32)
+    targets = np.empty((len(states), env.scene.target_dim), np.float32)
+    for i, s in enumerate(states):
+        ranges[i] = env.sensor.cast(env.scene.pose(s)).dist
+        targets[i] = env.target_of(s)
+    return ranges, targets
+
+
+def _episodes_from_input(src, name: str):
+    """``(episodes as [(known row columns, success)], one source row or None, origin)``."""
+    path = Path(src)
+    if path.is_dir():
+        ds = open_dataset(path)
+        ds.check_scene(name)
+        episodes = [(ds.frames[s:s + n].exclude("ranges", "target"), ok)
+                    for s, n, ok in ds.meta.episodes]
+        return episodes, None, f"resense:{path.resolve()}"
+    if not path.exists():
+        raise DatasetError(f"{path} does not exist")
+    cols, offsets, lengths = read_hdf5(path, name)
+    state, goal = _hdf5_states(name, cols)
+    source = TensorDict({k.replace("/", "."): torch.from_numpy(v) for k, v in cols.items()},
+                        [len(state)])
+    episodes = []
+    for e, (o, n) in enumerate(zip(offsets.tolist(), lengths.tolist())):
+        st = torch.from_numpy(state[o:o + n].astype(np.float64))
+        flags = torch.zeros(n, dtype=torch.bool)
+        td = TensorDict({
+            "state": st,
+            # the benchmark's goal is a later frame; only Two-Room records a commanded target
+            "goal_state": (torch.from_numpy(goal[o:o + n].astype(np.float64)) if goal is not None
+                           else torch.full_like(st, float("nan"))),
+            "action": torch.from_numpy(cols["action"][o:o + n].astype(np.float32)),
+            "episode": torch.full((n,), e, dtype=torch.int64), "step": torch.arange(n),
+            "is_first": flags.clone().index_fill_(0, torch.tensor([0]), True),
+            "is_last": flags.clone().index_fill_(0, torch.tensor([n - 1]), True),
+            "truncated": flags.clone().index_fill_(0, torch.tensor([n - 1]), True),
+            "terminated": flags.clone(), "source": source[o:o + n],
+        }, [n])
+        episodes.append((td, None))
+    return episodes, source[:1], f"resense:{path.resolve()}"
+
+
+def resense(src, name: str, out, workers: int = 2, progress: bool = True, **sensor_kwargs):
+    """Re-sense a dataset folder or HDF5 file on scene ``name`` into the folder ``out`` (resumable)."""
+    from torchrl_pcjepa.env import ENV_NAMES, make_env
+
+    if name not in HDF5_STATE_COLUMNS:
+        raise ValueError(f"unknown env {name!r}; valid names: {', '.join(ENV_NAMES)}")
+    env = make_env(name, **sensor_kwargs)
+    episodes, source, origin = _episodes_from_input(src, name)
+    dim = episodes[0][0]["state"].shape[-1]
+    if dim != env.scene.state_dim:
+        raise DatasetError(f"{src}: states have {dim} values, scene {name!r} needs {env.scene.state_dim}")
+    rows = sum(td.shape[0] for td, _ in episodes)
+    writer = DatasetWriter.create(Path(out), env, len(episodes), rows, origin, source=source)
+    dims = (env.scene.state_dim, env.scene.action_dim, env.scene.target_dim, env.sensor.num_rays)
+    todo = list(range(writer.episodes_done, len(episodes)))
+    bar = tqdm(total=rows, initial=writer.rows, desc=f"re-sensing {name}", unit="frame",
+               disable=not progress)
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        results = pool.map(_sense, [name] * len(todo), [writer.meta.sensor] * len(todo),
+                           [episodes[i][0]["state"].numpy() for i in todo])
+        for i, (ranges, targets) in zip(todo, results):
+            td, success = episodes[i]
+            n = td.shape[0]
+            full = row_template(*dims, n, None if source is None else td["source"])
+            full.update(td)
+            full["ranges"], full["target"] = torch.from_numpy(ranges), torch.from_numpy(targets)
+            writer.append(full, success)
+            bar.update(n)
+    bar.close()
+    return writer.finalize()
+
+
+def replay_mismatch(dataset, episodes: int = 3) -> float:
+    """Largest |state error| when each recorded action is replayed from its recorded state.
+
+    Zero (to float precision) means the recorded states and actions determine each other through
+    the simulator, so re-sensing states is equivalent to re-running the episodes.
+    """
+    from envs import make_scene
+
+    scene = make_scene(dataset.scene)
+    worst = 0.0
+    for start, n, _ in dataset.meta.episodes[:episodes]:
+        rows = dataset.frames[start:start + n]
+        goal = rows["goal_state"][0].numpy()
+        for t in range(n - 1):
+            scene.reset_to(rows["state"][t].numpy(), np.nan_to_num(goal))
+            scene.step(rows["action"][t].numpy().astype(np.float64))
+            worst = max(worst, float(np.abs(scene.get_state() - rows["state"][t + 1].numpy()).max()))
+    return worst

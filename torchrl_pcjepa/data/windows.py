@@ -1,0 +1,139 @@
+"""Training windows: T model steps at frameskip 5 inside one episode, with z-scored action blocks.
+
+A window starting at row ``r`` holds the frames ``r, r+5, …, r+5(T−1)`` and, for each, the block of
+the 5 raw actions that follow it, concatenated (5·A values) and z-scored with the dataset's
+statistics. :class:`WindowSampler` is a TorchRL ``Sampler`` over the dataset's replay buffer that
+draws window frames from a chosen set of episodes, which is what keeps train and validation apart;
+TorchRL's ``SliceSampler`` samples from every trajectory of a storage and cannot be restricted so.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from torchrl_pcjepa.data.dataset import Dataset, DatasetError, ranges_to_cloud
+
+__all__ = ["FRAMESKIP", "WindowSampler", "split_episodes", "TrainingWindows"]
+
+FRAMESKIP = 5
+
+
+def split_episodes(num_episodes: int, val_fraction: float = 0.1, seed: int = 0):
+    """Episode-disjoint ``(train ids, validation ids)`` drawn by a seed."""
+    if not 0 <= val_fraction < 1:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    perm = torch.randperm(num_episodes, generator=torch.Generator().manual_seed(seed))
+    n_val = int(round(num_episodes * val_fraction)) if num_episodes > 1 else 0
+    if val_fraction > 0 and num_episodes > 1:
+        n_val = max(1, n_val)
+    return perm[n_val:].sort().values, perm[:n_val].sort().values
+
+
+class WindowSampler(Sampler):
+    """Samples window frame rows ``(B·T,)`` from the given episodes of a frame storage.
+
+    Args:
+        bounds: ``(E, 2)`` start row and frame count of every episode in the storage.
+        episodes: ids (rows of ``bounds``) the windows may come from.
+        steps: model steps T per window.
+        frameskip: raw steps per model step.
+        generator: for reproducible sampling.
+
+    A window needs ``frameskip·T + 1`` frames (its last action block must end inside the episode);
+    shorter episodes are skipped, and a sampler left with none raises.
+    """
+
+    def __init__(self, bounds: torch.Tensor, episodes: torch.Tensor, steps: int,
+                 frameskip: int = FRAMESKIP, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.steps, self.frameskip = int(steps), int(frameskip)
+        span = self.frameskip * self.steps + 1
+        b = bounds[episodes]
+        starts = b[:, 1] - span + 1  # valid window starts per episode
+        keep = starts > 0
+        if not keep.any():
+            raise DatasetError(f"no episode is long enough for a window of {self.steps} model steps "
+                               f"({span} frames); the longest has {int(b[:, 1].max())} frames")
+        self.episode_start, self.num_starts = b[keep, 0], starts[keep]
+        self.skipped = int((~keep).sum())
+        self.offsets = torch.cumsum(self.num_starts, 0) - self.num_starts
+        self.total = int(self.num_starts.sum())
+        self.generator = generator
+
+    def __len__(self) -> int:
+        return self.total
+
+    def window_starts(self, n: int) -> torch.Tensor:
+        """``n`` window start rows, uniform over all valid starts of the chosen episodes."""
+        flat = torch.randint(self.total, (n,), generator=self.generator)
+        ep = torch.searchsorted(self.offsets, flat, right=True) - 1
+        return self.episode_start[ep] + (flat - self.offsets[ep])
+
+    def sample(self, storage, batch_size: int):
+        if batch_size % self.steps:
+            raise ValueError(f"batch_size {batch_size} is not a multiple of the window length {self.steps}")
+        starts = self.window_starts(batch_size // self.steps)
+        rows = starts[:, None] + self.frameskip * torch.arange(self.steps)
+        return rows.reshape(-1), {}
+
+    # A static dataset: the sampler has no state to save, restore or empty.
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        return None
+
+    def _empty(self) -> None:
+        return None
+
+    def dumps(self, path) -> None:
+        return None
+
+    def loads(self, path) -> None:
+        return None
+
+
+class TrainingWindows:
+    """Batches of windows ``{point_cloud (B, T, N, 3), action (B, T, 5·A), state, episode}``.
+
+    Examples:
+        >>> ds = open_dataset("data/tworoom")                                   # doctest: +SKIP
+        >>> train = TrainingWindows(ds, steps=4, split="train", batch_size=8)   # doctest: +SKIP
+        >>> train.sample()["action"].shape                                      # doctest: +SKIP
+        torch.Size([8, 4, 10])
+    """
+
+    def __init__(self, dataset: Dataset, steps: int, split: str = "train", batch_size: int = 128,
+                 val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP) -> None:
+        if split not in ("train", "val"):
+            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+        train, val = split_episodes(len(dataset.meta.episodes), val_fraction, seed)
+        ids = train if split == "train" else val
+        if ids.numel() == 0:
+            raise DatasetError(f"{dataset.folder}: the {split} split holds no episode")
+        self.dataset, self.steps, self.batch_size, self.frameskip = dataset, steps, batch_size, frameskip
+        self.sampler = WindowSampler(dataset.episode_bounds, ids, steps, frameskip,
+                                     torch.Generator().manual_seed(seed + (split == "val")))
+        self.buffer = dataset.replay_buffer(sampler=self.sampler, batch_size=batch_size * steps)
+        # a block is 5 raw actions side by side, so its statistics are the raw ones tiled
+        self.mean = torch.tensor(dataset.meta.action_mean, dtype=torch.float32).repeat(frameskip)
+        self.std = torch.tensor(dataset.meta.action_std, dtype=torch.float32).repeat(frameskip)
+        self.directions = dataset.directions()
+
+    def sample(self) -> TensorDict:
+        frames, info = self.buffer.sample(return_info=True)  # (B·T) rows from the memory map
+        b, t = self.batch_size, self.steps
+        actions = self._blocks(torch.as_tensor(info["index"]).reshape(b, t))
+        return TensorDict({
+            "point_cloud": ranges_to_cloud(frames["ranges"], self.directions).reshape(b, t, -1, 3),
+            "action": (actions - self.mean) / self.std,
+            "state": frames["state"].reshape(b, t, -1),
+            "episode": frames["episode"].reshape(b, t),
+        }, [b, t])
+
+    def _blocks(self, rows: torch.Tensor) -> torch.Tensor:
+        """The 5 raw actions after each frame row, concatenated: ``(B, T, 5·A)``."""
+        idx = rows[..., None] + torch.arange(self.frameskip)
+        return self.dataset.frames["action"][idx.reshape(-1)].reshape(*rows.shape, -1)
