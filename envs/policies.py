@@ -56,8 +56,7 @@ class DataPolicy:
 
     @staticmethod
     def _out(action, dim: int) -> np.ndarray:
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(dim), -1.0, 1.0)
-        return np.where(np.isfinite(a), a, 0.0)
+        return np.clip(np.asarray(action, dtype=np.float64).reshape(dim), -1.0, 1.0)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -69,7 +68,9 @@ class TwoRoomExpert(DataPolicy):
     The unit direction toward the waypoint gets Gaussian noise of std ``action_noise``; with probability
     ``repeat_prob`` the previous action is emitted again instead; the result is clipped to [-1, 1]. The
     waypoint is the door centre (112, 49) while the agent is on the other side of the wall from the goal
-    and farther than ``door_tol`` px from the door centre, the goal otherwise.
+    and farther than ``door_tol`` px from the door centre, the goal otherwise (the image benchmark's
+    expert, whose own action repeat never fires because it does not keep its last action; here the
+    repeat works as SPEC §1 states).
     """
 
     name = "tworoom"
@@ -202,27 +203,29 @@ class PushTExpert(DataPolicy):
     The T slides without friction and stops as soon as nothing pushes it (pymunk damping 0), so a push at
     outline point ``p`` with outward normal ``n`` moves it quasi-statically along ``f = -n`` and turns it by
     ``(p - com) x f / I``. Each candidate contact is scored by how well that motion matches the desired one
-    (toward the goal's centre of mass, and toward the goal angle), less a little for the walk to it;
-    the pusher keeps a chosen contact (in the T's body frame, so it follows the T) until a clearly better
-    one appears or ``commit`` steps have passed. It walks to a contact along the shortest path of a
-    visibility graph around the T (two rings of waypoints outside the T's convex hull, kept inside the
-    walls; the T inflated by the pusher's radius is the obstacle) and then pushes. Once the T is within
-    ``place_px`` / ``place_rad`` of the goal pose it walks to the goal's pusher position without touching
-    it. Actions are relative PD targets, ``a = clip((waypoint - agent) / 100, -1, 1)``, plus Gaussian noise
-    of std ``noise``.
+    (toward the goal's centre of mass, and toward the goal angle, with a ``spin_cost`` on turning once the
+    angle is nearly right), less a little for the walk to it. The pusher keeps a chosen contact (in the
+    T's body frame, so it follows the T) until a clearly better one appears or it has pushed there for
+    ``commit`` steps. It walks to a contact along the shortest path of a visibility graph around the T
+    (two rings of waypoints outside the T's convex hull, kept inside the walls; the T grown by the
+    pusher's radius is the obstacle) and then pushes. Once the T is within ``place_px`` / ``place_rad``
+    of the goal pose it walks to the goal's pusher position without touching it. Actions are relative PD
+    targets, ``a = clip((waypoint - agent) / 100, -1, 1)``, plus Gaussian noise of std ``noise``.
     """
 
     name = "pusht"
 
     def __init__(self, noise: float = 0.1, push_depth: float = 20.0, max_move: float = 40.0,
                  angle_weight: float = 1.0, walk_cost: float = 0.002, commit: int = 12,
-                 switch_margin: float = 0.25, place_px: float = 8.0, place_rad: float = 0.15):
+                 switch_margin: float = 0.25, place_px: float = 8.0, place_rad: float = 0.15,
+                 spin_cost: float = 0.3):
         from envs import pusht as P
         self._P = P
         self.noise = float(noise)
         self.push_depth = float(push_depth)
         self.max_move = float(max_move)
         self.angle_weight = float(angle_weight)
+        self.spin_cost = float(spin_cost)
         self.walk_cost = float(walk_cost)
         self.commit = int(commit)
         self.switch_margin = float(switch_margin)
@@ -257,7 +260,7 @@ class PushTExpert(DataPolicy):
         return pos, _rot(theta)
 
     def _hits(self, a_body: np.ndarray, b_body: np.ndarray, margin: float | None = None) -> np.ndarray:
-        """Whether the pusher's straight paths ``a -> b`` (body coordinates) cross the T grown by ``margin``."""
+        """Whether straight walks ``a -> b`` (body coordinates) cross the T grown by ``margin`` px."""
         m = self.margin if margin is None else margin
         return _segments_hit_rects(a_body, b_body, np.asarray(self.rects) + np.array([-m, m, -m, m]))
 
@@ -352,7 +355,10 @@ class PushTExpert(DataPolicy):
         w_des = float(np.clip(e_ang / 0.5, -1.0, 1.0))
         p = pos + self.pts @ rot.T
         f = -(self.nrm @ rot.T)
-        score = f @ v_des + self.angle_weight * w_des * _cross(p - com, f) / self.gyration
+        turn = _cross(p - com, f) / self.gyration
+        # Reward turning toward the goal angle; near it, discourage turning at all.
+        spin = self.spin_cost * (1.0 - abs(w_des)) * np.abs(turn)
+        score = f @ v_des + self.angle_weight * (w_des * turn - spin)
         approach = p - f * (self.r + self.gap)
         outside = np.any((approach < self.lo) | (approach > self.hi), axis=1)
         if walk is not None:
@@ -401,8 +407,8 @@ class PushTExpert(DataPolicy):
             if c != best:
                 self._held = 0
             c = self._contact = best
-        self._held += 1
         if touching[c]:
+            self._held += 1
             return p[c] - f[c] * self.r + f[c] * self.push_depth  # push along f through the contact
         return self._walk(agent, approach[c], pos, rot, plan)
 

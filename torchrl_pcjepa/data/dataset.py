@@ -113,6 +113,7 @@ class Meta:
     action_mean: list | None = None
     action_std: list | None = None
     complete: bool = False
+    files: dict = field(default_factory=dict)  # memmap file → bytes, checked before mapping
     extra: dict = field(default_factory=dict)
     format: str = FORMAT
     version: int = VERSION
@@ -176,7 +177,7 @@ class DatasetWriter:
 
         ``source`` is one row of extra columns (kept under ``source``) that every row will carry."""
         folder = Path(folder)
-        sensor_cfg = asdict(SensorConfig.of(env.sensor))
+        sensor_cfg = json.loads(json.dumps(asdict(SensorConfig.of(env.sensor))))  # as stored
         if (folder / META).exists():
             meta = Meta.read(folder)
             mismatch = {k: (getattr(meta, k), v) for k, v in
@@ -195,6 +196,8 @@ class DatasetWriter:
         template = row_template(meta.state_dim, meta.action_dim, meta.target_dim, meta.num_rays,
                                 capacity, None if source is None else source[:1].expand(capacity))
         frames = template.memmap_like(str(folder / FRAMES))
+        meta.files = {str(p.relative_to(folder)): p.stat().st_size
+                      for p in sorted((folder / FRAMES).glob("**/*.memmap"))}
         meta.write(folder)
         return cls(folder, meta, frames)
 
@@ -225,9 +228,15 @@ def _open_frames(folder: Path, meta: Meta) -> TensorDict:
     path = folder / FRAMES
     if not (path / "meta.json").exists():
         raise DatasetError(f"{folder} is truncated: {FRAMES}/ is missing")
+    # Mapping silently re-extends a cut file with zeros, so sizes are checked before mapping.
+    for name, size in meta.files.items():
+        f = folder / name
+        if not f.exists() or f.stat().st_size != size:
+            have = f.stat().st_size if f.exists() else "no"
+            raise DatasetError(f"{folder} is truncated: {name} has {have} bytes, {size} expected")
     try:
         frames = TensorDict.load_memmap(str(path))
-    except Exception as err:  # a missing or cut memmap file
+    except Exception as err:  # unreadable frame metadata
         raise DatasetError(f"{folder} is truncated: cannot map {FRAMES}/ ({err})") from None
     if frames.shape[0] != meta.capacity or meta.rows > meta.capacity:
         raise DatasetError(f"{folder} is truncated: {frames.shape[0]} rows mapped, "
