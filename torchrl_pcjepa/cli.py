@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 
@@ -69,6 +70,21 @@ def _cmd_resense(args) -> None:
     print(f"re-sensed {len(ds)} frames of {len(ds.meta.episodes)} episodes into {args.out}")
 
 
+def _cmd_train(args) -> None:
+    from torchrl_pcjepa.data.dataset import open_dataset
+    from torchrl_pcjepa.models.config import preset
+    from torchrl_pcjepa.train import train
+
+    meta = open_dataset(args.data).meta
+    cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
+    for name in ("epochs", "batch_size", "lr", "steps_per_epoch", "seed"):
+        if getattr(args, name) is not None:
+            setattr(cfg.train, name, getattr(args, name))
+    row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
+                max_steps=args.max_steps)
+    print(json.dumps(row, indent=1))
+
+
 def _bytes_per_frame(ds) -> float:
     from pathlib import Path
 
@@ -109,6 +125,22 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--out", required=True)
     rs.add_argument("--workers", type=int, default=2)
     rs.set_defaults(func=_cmd_resense)
+
+    t = sub.add_parser("train", help="train Point-LeWM or Point-Delta-JEPA on a dataset folder "
+                                     "(under torchrun for several processes)")
+    t.add_argument("--model", choices=["point-lewm", "point-delta-jepa"], required=True)
+    t.add_argument("--data", required=True)
+    t.add_argument("--out", required=True, help="run folder: model.json/.safetensors, trainer.pt, log")
+    t.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--device", default=None)
+    t.add_argument("--epochs", type=int)
+    t.add_argument("--batch-size", dest="batch_size", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--steps-per-epoch", dest="steps_per_epoch", type=int)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--max-steps", type=int, default=None, help="stop early (the schedule is unchanged)")
+    t.set_defaults(func=_cmd_train)
     return p
 
 
@@ -116,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, KeyError, FileNotFoundError) as err:
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
         print(f"pcjepa {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -1,0 +1,156 @@
+import doctest
+
+import pytest
+import torch
+
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.models import grouping
+from torchrl_pcjepa.models.grouping import (ball_query, farthest_point_sample, group, pack_valid,
+                                            reference_ball_query, reference_fps)
+
+
+def _clouds(valid_counts, n=3000, seed=0):
+    """A padded batch of random clouds in a 2 m box, each with its misses scattered at random slots."""
+    g = torch.Generator().manual_seed(seed)
+    clouds = torch.full((len(valid_counts), n, 3), -1.0)
+    for b, m in enumerate(valid_counts):
+        slots = torch.randperm(n, generator=g)[:m]
+        clouds[b, slots] = torch.rand(m, 3, generator=g) * 2.0 - torch.tensor([0.0, 1.0, 0.5])
+    return clouds
+
+
+def _grid_cloud():
+    """A ground plane on a 6.25 cm grid plus a box: exactly representable coordinates, many exact ties."""
+    xs = torch.arange(40) * 0.0625
+    plane = torch.cartesian_prod(xs, xs, torch.zeros(1))
+    box = torch.cartesian_prod(xs[10:20], xs[10:20], xs[1:8])
+    return torch.cat([plane, box])[None]
+
+
+@pytest.fixture(scope="module")
+def pusht_scans():
+    env = make_env("pusht", seed=0)
+    return torch.stack([env.reset()["point_cloud"] for _ in range(2)])
+
+
+def _assert_matches_reference(clouds, k, radius, n_samples=32, seed=0):
+    points, lengths = pack_valid(clouds)
+    centres = farthest_point_sample(points, lengths, k)
+    assert torch.equal(centres, reference_fps(points, lengths, k))
+    nbr = ball_query(points, lengths, centres, radius, n_samples, seed)
+    assert torch.equal(nbr, reference_ball_query(points, lengths, centres, radius, n_samples, seed))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fast_matches_reference_on_padded_random_batches(seed):
+    clouds = _clouds([3000, 2411, 1750, 40], seed=seed)  # the last has fewer points than centres
+    _assert_matches_reference(clouds, k=64, radius=0.2, seed=seed)
+    _assert_matches_reference(clouds, k=32, radius=0.05, n_samples=16, seed=seed)  # sparse balls
+
+
+def test_fast_matches_reference_with_exact_distance_ties():
+    _assert_matches_reference(_grid_cloud(), k=128, radius=0.13)
+
+
+def test_fast_matches_reference_on_real_scans(pusht_scans):
+    _assert_matches_reference(pusht_scans, k=256, radius=0.18)
+
+
+def test_pack_valid_keeps_order_and_pads():
+    clouds = _clouds([300, 120], n=500)
+    points, lengths = pack_valid(clouds)
+    assert lengths.tolist() == [300, 120] and points.shape == (2, 300, 3)
+    for b in range(2):
+        keep = ~(clouds[b] == -1).all(-1)
+        assert torch.equal(points[b, :lengths[b]], clouds[b, keep])
+    assert torch.equal(points[1, 120:], torch.zeros(180, 3))
+    single, n = pack_valid(clouds[1])
+    assert torch.equal(single, points[1:, :120]) and n.tolist() == [120]
+
+
+def test_fps_starts_at_the_lexicographic_minimum_and_spreads_out():
+    points, lengths = pack_valid(_clouds([2000]))
+    p = points[0]
+    idx = farthest_point_sample(points, lengths, 50)[0]
+    assert idx[0] == min(range(2000), key=lambda i: p[i].tolist())
+    assert len(set(idx.tolist())) == 50
+    for j in range(1, 50):  # centre j is the farthest point from the centres before it
+        d = ((p[:, None] - p[idx[:j]][None]) ** 2).sum(-1).min(1).values
+        assert d[idx[j]] >= d.max() * (1 - 1e-6)  # up to the rounding of another summation order
+
+
+def test_fps_repeats_cyclically_when_the_cloud_is_smaller_than_k():
+    points, lengths = pack_valid(_clouds([7]))
+    idx = farthest_point_sample(points, lengths, 20)[0]
+    assert sorted(idx[:7].tolist()) == list(range(7))
+    assert torch.equal(idx, idx[torch.arange(20) % 7])
+
+
+def test_small_balls_repeat_their_candidates_cyclically():
+    far = torch.tensor([[5.0, 5.0, 5.0]]) + 0.01 * torch.rand(5, 3)
+    cloud = torch.cat([_clouds([500])[0], far])
+    points, lengths = pack_valid(cloud)
+    centres = torch.tensor([[lengths.item() - 1]])  # a point of the isolated cluster of 5
+    nbr = ball_query(points, lengths, centres, radius=0.1)[0, 0]
+    assert set(nbr.tolist()) == set(range(lengths.item() - 5, lengths.item()))
+    assert torch.equal(nbr, nbr[torch.arange(32) % 5])
+
+
+def test_neighbours_lie_within_the_radius():
+    centres, neighbours = group(_clouds([3000, 1000]), k=64, radius=0.15)
+    d2 = ((neighbours - centres[:, :, None]) ** 2).sum(-1)
+    assert d2.max() <= torch.tensor(0.15 * 0.15, dtype=torch.float32)
+
+
+def test_permuting_points_changes_nothing():
+    for cloud in (_clouds([2500])[0], _grid_cloud()[0]):
+        perm = torch.randperm(len(cloud), generator=torch.Generator().manual_seed(1))
+        a = group(cloud, k=64, radius=0.2, seed=5)
+        b = group(cloud[perm], k=64, radius=0.2, seed=5)
+        assert torch.equal(a[0], b[0])
+        assert torch.equal(a[1], b[1])  # same selection, even in the same order
+
+
+def test_seeds_draw_different_uniform_selections():
+    cloud = torch.rand(64, 3, generator=torch.Generator().manual_seed(0)) * 0.1  # one ball holding all 64 points
+    points, lengths = pack_valid(cloud)
+    centres = torch.tensor([[0]])
+    draws = torch.stack([ball_query(points, lengths, centres, 1.0, 32, seed=s)[0, 0]
+                         for s in range(400)])
+    assert (draws[1:] != draws[0]).any(1).all()
+    assert all(len(set(d)) == 32 for d in draws.tolist())  # without replacement
+    freq = torch.zeros(64).index_add_(0, draws.flatten(), torch.ones(draws.numel())) / 400
+    assert freq.min() > 0.4 and freq.max() < 0.6  # each point is kept half the time (±4 sd)
+
+
+def test_sentinels_are_never_selected():
+    # returns crowded around the sentinel would pick it up if it were not dropped
+    cloud = torch.full((2000, 3), -1.0)
+    cloud[::2] = -1.0 + 0.05 * torch.randn(1000, 3, generator=torch.Generator().manual_seed(0))
+    centres, neighbours = group(cloud, k=32, radius=0.2)
+    valid = cloud[::2]
+    for pts in (centres.reshape(-1, 3), neighbours.reshape(-1, 3)):
+        assert not (pts == -1.0).all(-1).any()
+        assert (pts[:, None] == valid[None]).all(-1).any(1).all()
+
+
+@pytest.mark.parametrize("cloud, message", [
+    (torch.zeros(2, 100, 2), r"shape \(B, N, 3\)"),
+    (torch.zeros(100), r"shape \(B, N, 3\)"),
+    (torch.tensor([[[0.0, float("nan"), 0.0]]]), "NaN or infinite"),
+    (torch.tensor([[[0.0, float("inf"), 0.0]]]), "NaN or infinite"),
+    (torch.stack([torch.zeros(10, 3), torch.full((10, 3), -1.0)]), "all-miss scan at batch index 1"),
+])
+def test_bad_clouds_are_refused(cloud, message):
+    with pytest.raises(ValueError, match=message):
+        group(cloud, k=8, radius=0.1)
+
+
+def test_centres_must_index_valid_points():
+    points, lengths = pack_valid(_clouds([100, 50]))
+    with pytest.raises(ValueError, match="valid points"):
+        ball_query(points, lengths, torch.tensor([[0], [60]]), 0.1)
+
+
+def test_docstring_examples():
+    assert doctest.testmod(grouping, extraglobs={"torch": torch}).failed == 0

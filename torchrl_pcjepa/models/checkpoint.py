@@ -1,0 +1,123 @@
+"""World-model checkpoints: weights in safetensors plus a JSON card, written atomically.
+
+``NAME.safetensors`` holds the weights; ``NAME.json`` the format tag, the configuration, the scene,
+its workspace affine, the dataset's action statistics and the training position. A checkpoint is
+rebuilt from these two files alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from torchrl_pcjepa.models.config import WorldModelConfig
+from torchrl_pcjepa.models.jepa import PointJEPA
+
+__all__ = ["CheckpointError", "CARD_FORMAT", "save_world_model", "load_world_model", "WorldModel"]
+
+CARD_FORMAT = "torchrl-pcjepa-world-model"
+CARD_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A file that is not, or no longer, a loadable world-model checkpoint."""
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _paths(path) -> tuple[Path, Path]:
+    p = Path(path)
+    stem = p.with_suffix("") if p.suffix in (".json", ".safetensors") else p
+    return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+
+
+def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) -> Path:
+    """Write ``path.safetensors`` then ``path.json`` (the card last: a card always has its weights)."""
+    weights, card = _paths(path)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    _atomic(weights, lambda p: save_file(state, str(p)))
+    cfg = model.cfg
+    body = {"format": CARD_FORMAT, "version": CARD_VERSION, "model": cfg.model, "scene": cfg.scene,
+            "config": cfg.to_dict(),
+            "workspace": {"centre": list(cfg.encoder.centre), "scale": cfg.encoder.scale},
+            "action_mean": list(map(float, action_mean)), "action_std": list(map(float, action_std)),
+            "weights": weights.name, "weights_bytes": weights.stat().st_size, **info}
+    _atomic(card, lambda p: p.write_text(json.dumps(body, indent=1)))
+    return card
+
+
+class WorldModel:
+    """A loaded checkpoint: the :class:`PointJEPA` in eval mode and its card."""
+
+    def __init__(self, model: PointJEPA, card: dict) -> None:
+        self.model, self.card = model, card
+
+    @property
+    def scene(self) -> str:
+        return self.card["scene"]
+
+    @property
+    def action_mean(self) -> torch.Tensor:
+        return torch.tensor(self.card["action_mean"], dtype=torch.float32)
+
+    @property
+    def action_std(self) -> torch.Tensor:
+        return torch.tensor(self.card["action_std"], dtype=torch.float32)
+
+    def check_env(self, env) -> None:
+        """Refuse an env of another scene than the one the model was trained on."""
+        name = getattr(getattr(env, "scene", None), "name", None)
+        if name != self.scene:
+            raise CheckpointError(f"checkpoint was trained on scene {self.scene!r}, the env is {name!r}")
+
+
+def load_world_model(path, env=None, device="cpu") -> WorldModel:
+    """Rebuild a world model from its checkpoint alone; refuse foreign, truncated or mismatched files.
+
+    Examples:
+        >>> wm = load_world_model("runs/tworoom/model.json")          # doctest: +SKIP
+        >>> wm.model.encoder_module()                                  # doctest: +SKIP
+    """
+    weights, card_path = _paths(path)
+    if not card_path.exists():
+        raise CheckpointError(f"{card_path} does not exist")
+    try:
+        card = json.loads(card_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{card_path} is truncated or not a checkpoint card: {err}") from None
+    if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
+        raise CheckpointError(f"{card_path} is not a {CARD_FORMAT} card "
+                              f"(format {card.get('format') if isinstance(card, dict) else None!r})")
+    if card.get("version") != CARD_VERSION:
+        raise CheckpointError(f"{card_path} has card version {card.get('version')}, expected {CARD_VERSION}")
+    weights = card_path.with_name(card["weights"])
+    if not weights.exists():
+        raise CheckpointError(f"{card_path} names weights {weights.name} that do not exist")
+    if weights.stat().st_size != card["weights_bytes"]:
+        raise CheckpointError(f"{weights} is truncated: {weights.stat().st_size} bytes, "
+                              f"{card['weights_bytes']} expected")
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError) as err:
+        raise CheckpointError(f"{weights} is not a readable safetensors file: {err}") from None
+    model = PointJEPA(WorldModelConfig.from_dict(card["config"]))
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{weights} does not match its configuration: missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]}")
+    wm = WorldModel(model.to(device).eval(), card)
+    if env is not None:
+        wm.check_env(env)
+    return wm

@@ -1,0 +1,185 @@
+"""World-model configuration as data: the paper's sizes, a CPU preset, and per-scene geometry.
+
+Per-scene values (workspace affine, ball radius, token count) come from :data:`SCENE_GEOMETRY`, never
+from branches in model code. ``preset("paper", scene, model)`` reproduces SPEC §3–5 exactly;
+``preset("cpu", ...)`` shrinks widths, depth and token count so that a useful model trains on two CPU
+cores in about an hour (see :func:`cpu_preset` for the sizes and why).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+__all__ = ["SceneGeometry", "SCENE_GEOMETRY", "EncoderConfig", "PredictorConfig", "ObjectiveConfig",
+           "TrainConfig", "WorldModelConfig", "preset", "MODEL_KINDS", "PRESETS"]
+
+MODEL_KINDS = ("point-lewm", "point-delta-jepa")
+PRESETS = ("paper", "cpu")
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """The fixed workspace map ``p ↦ (p − centre) / scale`` and the tokenizer's scale for a scene."""
+
+    tokens: int
+    radius: float
+    centre: tuple[float, float, float]
+    scale: float
+
+
+# SPEC §3: FPS centres, ball radius (m), affine centre c (sensor frame, m) and scale s.
+SCENE_GEOMETRY = {
+    "cube": SceneGeometry(512, 0.03, (1.27, 0.0, 0.25), 0.75),
+    "tworoom": SceneGeometry(256, 0.15, (4.29, 0.0, 0.29), 1.77),
+    "pusht": SceneGeometry(256, 0.18, (4.88, 0.0, 0.33), 2.01),
+    "reacher": SceneGeometry(256, 0.04, (0.98, 0.0, 0.17), 0.48),
+}
+
+
+@dataclass
+class EncoderConfig:
+    """Point-BERT tokenizer + LayerNorm-only ViT trunk (SPEC §3)."""
+
+    tokens: int = 256
+    radius: float = 0.15
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    scale: float = 1.0
+    group_size: int = 32
+    tokenizer_hidden: tuple[int, int] = (128, 256)
+    width: int = 192
+    depth: int = 12
+    heads: int = 3
+    mlp: int = 768
+    fourier_bands: int = 32
+    wavelengths: tuple[float, float] = (2.0, 0.013)
+    latent: int = 192
+
+
+@dataclass
+class PredictorConfig:
+    """LeWorldModel's causal AdaLN-zero predictor and its action embedder (SPEC §4)."""
+
+    width: int = 192
+    depth: int = 6
+    heads: int = 16
+    head_dim: int = 64
+    mlp: int = 2048
+    dropout: float = 0.1
+    context: int = 3
+    action_dim: int = 10  # 5 raw actions × the scene's action size
+    action_conv: int = 10
+    action_hidden: int = 768
+    projector_hidden: int = 2048
+
+
+@dataclass
+class ObjectiveConfig:
+    """The anti-collapse term: SIGReg (Point-LeWM) or action reconstruction (Point-Delta-JEPA)."""
+
+    kind: str = "sigreg"
+    sigreg_weight: float = 0.09
+    sigreg_knots: int = 17
+    sigreg_projections: int = 1024
+    action_weight: float = 10.0
+    action_horizon: int = 5
+    decoder_depth: int = 3
+    decoder_heads: int = 8
+    decoder_head_dim: int = 64
+    decoder_ffn: int = 512
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (SPEC §5)."""
+
+    lr: float = 5e-5
+    weight_decay: float = 1e-3
+    batch_size: int = 128
+    warmup: float = 0.01
+    epochs: int = 10
+    grad_clip: float = 1.0
+    window: int = 4
+    val_fraction: float = 0.1
+    steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
+    seed: int = 0
+
+
+@dataclass
+class WorldModelConfig:
+    """Everything that defines a world model and how it trains."""
+
+    model: str = "point-lewm"
+    scene: str = "tworoom"
+    preset: str = "paper"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WorldModelConfig":
+        def build(kind, values):
+            names = {f.name: f for f in dataclasses.fields(kind)}
+            unknown = set(values) - set(names)
+            if unknown:
+                raise ValueError(f"unknown {kind.__name__} fields {sorted(unknown)}")
+            return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+        return cls(model=d["model"], scene=d["scene"], preset=d["preset"],
+                   encoder=build(EncoderConfig, d["encoder"]),
+                   predictor=build(PredictorConfig, d["predictor"]),
+                   objective=build(ObjectiveConfig, d["objective"]), train=build(TrainConfig, d["train"]))
+
+
+def _check(model: str, preset_name: str, scene: str) -> None:
+    if model not in MODEL_KINDS:
+        raise ValueError(f"unknown model {model!r}; valid: {', '.join(MODEL_KINDS)}")
+    if preset_name not in PRESETS:
+        raise ValueError(f"unknown preset {preset_name!r}; valid: {', '.join(PRESETS)}")
+    if scene not in SCENE_GEOMETRY:
+        raise ValueError(f"unknown scene {scene!r}; valid: {', '.join(sorted(SCENE_GEOMETRY))}")
+
+
+def preset(name: str, scene: str, model: str = "point-lewm", action_size: int = 2) -> WorldModelConfig:
+    """The configuration of ``model`` on ``scene`` at preset ``name`` ("paper" or "cpu").
+
+    Examples:
+        >>> cfg = preset("paper", "cube", "point-delta-jepa", action_size=5)
+        >>> cfg.encoder.tokens, cfg.encoder.radius, cfg.predictor.action_dim, cfg.train.window
+        (512, 0.03, 25, 6)
+    """
+    _check(model, name, scene)
+    geo = SCENE_GEOMETRY[scene]
+    cfg = WorldModelConfig(model=model, scene=scene, preset=name)
+    cfg.encoder = dataclasses.replace(cfg.encoder, tokens=geo.tokens, radius=geo.radius,
+                                      centre=geo.centre, scale=geo.scale)
+    cfg.predictor.action_dim = 5 * action_size
+    if model == "point-delta-jepa":
+        cfg.objective.kind = "action"
+        cfg.train.window = 6
+    return cpu_preset(cfg) if name == "cpu" else cfg
+
+
+def cpu_preset(cfg: WorldModelConfig) -> WorldModelConfig:
+    """Shrink a paper configuration for two CPU cores.
+
+    Sizes and why: a quarter of the tokens (64, 128 on Cube), since grouping and attention cost grow
+    with them and 64 metric balls still cover the moving entities; 16 points per ball; a 96-wide,
+    4-deep, 3-head trunk (0.51 M parameters against 5.5 M); a 3-block predictor of 4 heads × 32 with
+    a 384 MLP (0.54 M against 10.8 M) at the encoder's latent width; projector hidden 512 (1.27 M
+    parameters in all); learning rate 3e-4 and batch 32 windows, since a small model trained for
+    about an hour needs larger steps than the paper's 10 epochs at 5e-5.
+    """
+    e, p, o, t = cfg.encoder, cfg.predictor, cfg.objective, cfg.train
+    cfg.encoder = dataclasses.replace(e, tokens=e.tokens // 4, group_size=16, tokenizer_hidden=(64, 128),
+                                      width=96, depth=4, heads=3, mlp=384, latent=96)
+    cfg.predictor = dataclasses.replace(p, width=96, depth=3, heads=4, head_dim=32, mlp=384,
+                                        action_hidden=192, projector_hidden=512)
+    cfg.objective = dataclasses.replace(o, decoder_depth=2, decoder_heads=4, decoder_head_dim=32,
+                                        decoder_ffn=256, sigreg_projections=256)
+    cfg.train = dataclasses.replace(t, lr=3e-4, batch_size=32, epochs=4)
+    return cfg

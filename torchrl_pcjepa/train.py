@@ -1,0 +1,195 @@
+"""Offline training of Point-LeWM and Point-Delta-JEPA on a dataset folder (SPEC §5).
+
+AdamW with 1 % linear warmup then cosine decay, gradient clipping, bf16 autocast on CUDA, tqdm
+progress, a held-out validation loss on episode-disjoint windows and a collapse monitor every epoch
+(per-dimension latent std, the SIGReg statistic, effective rank), all appended to ``log.jsonl``.
+Checkpoints are written atomically: ``model.safetensors`` + ``model.json`` (what a user loads) and
+``trainer.pt`` (optimiser, schedule, sampler and RNG state), so ``resume=True`` continues a killed run
+from its last checkpoint exactly. Several processes under ``torchrun`` train data-parallel (DDP,
+NCCL on GPUs, gloo on CPUs); rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from tqdm.auto import tqdm
+
+from torchrl_pcjepa.data.dataset import open_dataset
+from torchrl_pcjepa.data.windows import TrainingWindows
+from torchrl_pcjepa.models.checkpoint import save_world_model
+from torchrl_pcjepa.models.config import WorldModelConfig
+from torchrl_pcjepa.models.jepa import PointJEPA
+from torchrl_pcjepa.models.objectives import sigreg
+
+__all__ = ["train", "collapse_monitor", "warmup_cosine"]
+
+
+def warmup_cosine(total: int, warmup: float):
+    """Learning-rate factor per step: linear warmup over ``warmup`` of the run, then cosine to 0."""
+    w = max(1, int(round(total * warmup)))
+
+    def factor(step: int) -> float:
+        if step < w:
+            return (step + 1) / w
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - w) / max(1, total - w))))
+
+    return factor
+
+
+def effective_rank(z: torch.Tensor) -> float:
+    """exp(entropy) of the normalised singular values of centred latents ``(B, D)``."""
+    s = torch.linalg.svdvals(z - z.mean(0))
+    p = s / s.sum().clamp_min(1e-12)
+    return float(torch.exp(-(p * p.clamp_min(1e-12).log()).sum()))
+
+
+def collapse_monitor(z: torch.Tensor) -> dict:
+    """Collapse diagnostics of latents ``(B, D)``: std per dimension, SIGReg, effective rank."""
+    std = z.std(0)
+    g = torch.Generator(device=z.device).manual_seed(0)
+    return {"latent_std_mean": float(std.mean()), "latent_std_min": float(std.min()),
+            "sigreg": float(sigreg(z, generator=g)), "effective_rank": effective_rank(z)}
+
+
+def _distributed() -> tuple[int, int]:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _state(path: Path):
+    return torch.load(path, weights_only=False) if path.exists() else None
+
+
+def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | None = None,
+          max_steps: int | None = None, val_batches: int = 4, checkpoint_every: int = 200,
+          progress: bool = True) -> dict:
+    """Train ``cfg`` on the dataset folder ``data`` into the run folder ``out``; return the last log row.
+
+    ``max_steps`` stops early (the schedule still spans the whole run), for tests and smoke runs.
+    """
+    rank, world = _distributed()
+    device = torch.device(device or (f"cuda:{rank % torch.cuda.device_count()}"
+                                     if torch.cuda.is_available() else "cpu"))
+    out = Path(out)
+    ds = open_dataset(data)
+    ds.check_scene(cfg.scene)
+    if 5 * ds.meta.action_dim != cfg.predictor.action_dim:
+        raise ValueError(f"dataset actions have {ds.meta.action_dim} values, the model expects blocks "
+                         f"of {cfg.predictor.action_dim} (5 × {cfg.predictor.action_dim // 5})")
+    t = cfg.train
+    if (out / "model.json").exists() and not resume:
+        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose "
+                              "another --out")
+    torch.manual_seed(t.seed + rank)
+    windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
+    val = TrainingWindows(ds, t.window, "val", t.batch_size, t.val_fraction, t.seed)
+    steps_per_epoch = t.steps_per_epoch or max(1, len(windows.sampler) // (t.batch_size * world))
+    total = t.epochs * steps_per_epoch
+    model = PointJEPA(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(total, t.warmup))
+    step = 0
+    saved = _state(out / "trainer.pt") if resume else None
+    if resume and saved is None:
+        raise FileNotFoundError(f"--resume: {out} holds no trainer.pt to resume from")
+    if saved is not None:
+        if saved["config"] != cfg.to_dict():
+            raise ValueError(f"--resume: {out} was started with another configuration")
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        if len(saved["rngs"]) != world:
+            raise ValueError(f"--resume: {out} was trained by {len(saved['rngs'])} processes, not {world}")
+        sampler_rng, torch_rng = saved["rngs"][rank]
+        windows.sampler.generator.set_state(sampler_rng)
+        torch.set_rng_state(torch_rng)
+        model.encoder.calls.fill_(saved["encoder_calls"])
+        step = saved["step"]
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext())
+    log_path = out / "log.jsonl"
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    stop = min(total, max_steps) if max_steps else total
+    bar = tqdm(total=stop, initial=step, desc=f"training {cfg.model} on {cfg.scene}",
+               disable=not progress or rank != 0)
+    row: dict = {}
+    t0 = time.time()
+    while step < stop:
+        model.train()
+        batch = windows.sample().to(device)
+        with autocast:
+            losses = net(batch)
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        grad = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+        opt.step()
+        sched.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix({k: f"{float(v):.4f}" for k, v in losses.items() if k != "latents"})
+        end_of_epoch = step % steps_per_epoch == 0 or step == stop
+        if end_of_epoch:
+            row = {"step": step, "epoch": step / steps_per_epoch, "lr": sched.get_last_lr()[0],
+                   "grad_norm": float(grad), "seconds": time.time() - t0,
+                   **{f"train_{k}": float(v) for k, v in losses.items() if k != "latents"},
+                   **_validate(model, val, val_batches, device, autocast)}
+            if rank == 0:
+                with open(log_path, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+        if end_of_epoch or step % checkpoint_every == 0:
+            rngs = _gather((windows.sampler.generator.get_state(), torch.get_rng_state()), world)
+            if rank == 0:
+                _checkpoint(out, model, opt, sched, rngs, ds, cfg, step)
+    bar.close()
+    if world > 1:
+        dist.barrier()
+    return row
+
+
+def _validate(model, val, batches, device, autocast) -> dict:
+    model.eval()
+    sums: dict = {}
+    zs = []
+    gen_state = val.sampler.generator.get_state()
+    val.sampler.generator.manual_seed(0)  # the same validation windows every epoch
+    with torch.no_grad(), autocast:
+        for _ in range(batches):
+            out = model.loss(val.sample().to(device))
+            for k, v in out.items():
+                if k != "latents":
+                    sums[k] = sums.get(k, 0.0) + float(v) / batches
+            zs.append(out["latents"][:, 0].float())
+    val.sampler.generator.set_state(gen_state)
+    return {**{f"val_{k}": v for k, v in sums.items()}, **collapse_monitor(torch.cat(zs))}
+
+
+def _gather(obj, world: int) -> list:
+    """Every rank's ``obj``, in rank order (each process samples its own windows)."""
+    if world == 1:
+        return [obj]
+    out = [None] * world
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def _checkpoint(out, model, opt, sched, rngs, ds, cfg, step) -> None:
+    save_world_model(out / "model", model, ds.meta.action_mean, ds.meta.action_std, step=step,
+                     dataset=str(ds.folder))
+    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+             "rngs": rngs, "encoder_calls": int(model.encoder.calls), "step": step,
+             "config": cfg.to_dict()}
+    tmp = out / "trainer.pt.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, out / "trainer.pt")
