@@ -1,7 +1,10 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from torchrl_pcjepa import make_env
+from torchrl_pcjepa.models import preset
 
 
 @pytest.fixture(scope="session")
@@ -13,3 +16,15 @@ def cube_env():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def tiny_config(scene="tworoom", model="point-lewm", action_size=2):
+    """A world model small enough to train for a few hundred steps inside a test."""
+    cfg = preset("cpu", scene, model, action_size)
+    cfg.encoder = dataclasses.replace(cfg.encoder, tokens=32, group_size=8, tokenizer_hidden=(32, 64),
+                                      width=32, depth=1, heads=2, mlp=64, latent=32)
+    cfg.predictor = dataclasses.replace(cfg.predictor, width=32, depth=1, heads=2, head_dim=16, mlp=64,
+                                        action_hidden=32, projector_hidden=64, dropout=0.0)
+    cfg.objective = dataclasses.replace(cfg.objective, decoder_depth=1, decoder_heads=2,
+                                        decoder_head_dim=16, decoder_ffn=64, sigreg_projections=64)
+    return cfg

@@ -112,7 +112,7 @@ def test_permuting_points_changes_nothing():
 
 
 def test_seeds_draw_different_uniform_selections():
-    cloud = torch.rand(64, 3, generator=torch.Generator().manual_seed(0)) * 0.1  # one ball holding all 64 points
+    cloud = torch.rand(64, 3, generator=torch.Generator().manual_seed(0)) * 0.1  # all in one ball
     points, lengths = pack_valid(cloud)
     centres = torch.tensor([[0]])
     draws = torch.stack([ball_query(points, lengths, centres, 1.0, 32, seed=s)[0, 0]
@@ -146,10 +146,14 @@ def test_bad_clouds_are_refused(cloud, message):
         group(cloud, k=8, radius=0.1)
 
 
-def test_centres_must_index_valid_points():
+def test_bad_arguments_are_refused():
     points, lengths = pack_valid(_clouds([100, 50]))
     with pytest.raises(ValueError, match="valid points"):
         ball_query(points, lengths, torch.tensor([[0], [60]]), 0.1)
+    with pytest.raises(ValueError, match="radius > 0"):
+        ball_query(points, lengths, torch.tensor([[0], [0]]), 0.0)
+    with pytest.raises(ValueError, match="k must be positive"):
+        farthest_point_sample(points, lengths, 0)
 
 
 def test_docstring_examples():

@@ -138,12 +138,12 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         sched.step()
         step += 1
         bar.update(1)
-        bar.set_postfix({k: f"{float(v):.4f}" for k, v in losses.items() if k != "latents"})
+        bar.set_postfix({k: f"{v.item():.4f}" for k, v in losses.items() if k != "latents"})
         end_of_epoch = step % steps_per_epoch == 0 or step == stop
         if end_of_epoch:
             row = {"step": step, "epoch": step / steps_per_epoch, "lr": sched.get_last_lr()[0],
                    "grad_norm": float(grad), "seconds": time.time() - t0,
-                   **{f"train_{k}": float(v) for k, v in losses.items() if k != "latents"},
+                   **{f"train_{k}": v.item() for k, v in losses.items() if k != "latents"},
                    **_validate(model, val, val_batches, device, autocast)}
             if rank == 0:
                 with open(log_path, "a") as f:

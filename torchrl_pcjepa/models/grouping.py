@@ -7,7 +7,8 @@ invariant to permuting a scan:
   distance ties towards the lexicographically smaller point.
 - The ball query ranks the candidates inside a ball by a pseudo-random 63-bit key hashed from the
   float32 bit patterns of each point and the seed, and keeps the ``n_samples`` smallest keys. That
-  is a uniform draw without replacement, reproducible from the seed.
+  is a uniform draw without replacement, reproducible from the seed. A point has one key per seed,
+  so overlapping balls agree on which of their shared points they prefer.
 
 The fast paths are numba kernels, parallel over clouds; :func:`reference_fps` and
 :func:`reference_ball_query` are plain-torch statements of the same rules, kept here for the tests and
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchrl_pcjepa.transforms import valid_mask
+from torchrl_pcjepa.sensor import SENTINEL
 
 __all__ = ["pack_valid", "farthest_point_sample", "ball_query", "group", "point_keys",
            "reference_fps", "reference_ball_query"]
@@ -59,19 +60,19 @@ def pack_valid(clouds: Tensor) -> tuple[Tensor, Tensor]:
         clouds = clouds.unsqueeze(0)
     if clouds.dim() != 3 or clouds.shape[-1] != 3:
         raise ValueError(f"clouds must have shape (B, N, 3) or (N, 3), got {tuple(clouds.shape)}")
-    clouds = clouds.detach().to("cpu", torch.float32)
-    if not torch.isfinite(clouds).all():
+    # numpy, single-threaded: a chain of small multi-threaded torch ops stalled for ~20 ms per cloud
+    # on a busy 2-core machine, 40x the work
+    c = _np_points(clouds)
+    if not np.isfinite(c).all():
         raise ValueError("clouds contain NaN or infinite coordinates")
-    valid = valid_mask(clouds)
+    valid = (c != SENTINEL).any(-1)
     lengths = valid.sum(1)
-    empty = (lengths == 0).nonzero()
-    if len(empty):
-        raise ValueError(f"all-miss scan at batch index {empty[0].item()}: no valid point to group")
-    b, i = valid.nonzero(as_tuple=True)  # row-major, so each cloud's points keep their order
-    slot = valid.cumsum(1)[b, i] - 1
-    points = clouds.new_zeros(clouds.shape[0], int(lengths.max()), 3)
-    points[b, slot] = clouds[b, i]
-    return points, lengths
+    if not lengths.all():
+        raise ValueError(f"all-miss scan at batch index {np.argmin(lengths)}: no valid point to group")
+    points = np.zeros((len(c), lengths.max(), 3), np.float32)
+    for b, n in enumerate(lengths):
+        points[b, :n] = c[b, valid[b]]
+    return torch.from_numpy(points), torch.from_numpy(lengths.astype(np.int64))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -114,6 +115,7 @@ def _fps_cloud(p, n, k, out):
 
 @numba.njit(cache=True, parallel=True)
 def _fps_batch(points, lengths, k, out):
+    """:func:`_fps_cloud` of every cloud of ``points (B, M, 3)``, the clouds spread over threads."""
     for b in numba.prange(points.shape[0]):
         _fps_cloud(points[b], lengths[b], k, out[b])
 
@@ -137,8 +139,16 @@ def farthest_point_sample(points: Tensor, lengths: Tensor, k: int) -> Tensor:
         >>> farthest_point_sample(pts, torch.tensor([3]), 4).tolist()  # the 4th point is padding
         [[0, 1, 2, 0]]
     """
+    if k < 1:
+        raise ValueError(f"k must be positive, got {k}")
     out = np.empty((points.shape[0], k), np.int64)
-    _fps_batch(_np_points(points), lengths.numpy(), k, out)
+    p, n = _np_points(points), lengths.numpy()
+    # one cloud runs on this thread: in a one-iteration parallel region numba's OpenMP worker spins
+    # idle, and on a busy 2-core machine that made FPS of one 8000-point scan 3x slower (7.5 ms, 2.3 ms)
+    if len(n) == 1:
+        _fps_cloud(p[0], n[0], k, out[0])
+    else:
+        _fps_batch(p, n, k, out)
     return torch.from_numpy(out)
 
 
@@ -164,7 +174,7 @@ def _keys_cloud(bits, n, seed_hash, out):
 
 @numba.njit(cache=True)
 def _ball_cloud(p, keys, n, centres, r2, cell, m, out, cand_key, cand_idx):
-    """Ball query of one cloud ``p[:n]`` into ``out (k, m)`` through a uniform grid of ``cell``.
+    """Ball query of one cloud ``p[:n]`` with point ``keys`` into ``out (k, m)``, by a grid of ``cell``.
 
     The points are sorted by cell id with x the fastest axis, so the three cells along x of each
     (dy, dz) neighbour row are one contiguous run found by two binary searches.
@@ -226,15 +236,21 @@ def _ball_cloud(p, keys, n, centres, r2, cell, m, out, cand_key, cand_idx):
             out[q, j] = cand_idx[j % kept]
 
 
+@numba.njit(cache=True)
+def _ball_one(points, bits, n, centres, seed_hash, r2, cell, m, out):
+    """Keys and ball query of one cloud, with its own candidate buffers."""
+    keys = np.empty(n, np.int64)
+    _keys_cloud(bits, n, seed_hash, keys)
+    cand_key = np.empty(m, np.int64)
+    cand_idx = np.empty(m, np.int64)
+    _ball_cloud(points, keys, n, centres, r2, cell, m, out, cand_key, cand_idx)
+
+
 @numba.njit(cache=True, parallel=True)
 def _ball_batch(points, bits, lengths, centres, seed_hash, r2, cell, m, out):
+    """:func:`_ball_one` of every cloud, the clouds spread over threads."""
     for b in numba.prange(points.shape[0]):
-        n = lengths[b]
-        keys = np.empty(n, np.int64)
-        _keys_cloud(bits[b], n, seed_hash, keys)
-        cand_key = np.empty(m, np.int64)
-        cand_idx = np.empty(m, np.int64)
-        _ball_cloud(points[b], keys, n, centres[b], r2, cell, m, out[b], cand_key, cand_idx)
+        _ball_one(points[b], bits[b], lengths[b], centres[b], seed_hash, r2, cell, m, out[b])
 
 
 def ball_query(points: Tensor, lengths: Tensor, centres: Tensor, radius: float, n_samples: int = 32,
@@ -261,11 +277,17 @@ def ball_query(points: Tensor, lengths: Tensor, centres: Tensor, radius: float, 
         >>> sorted(set(nb[0, 0].tolist())), nb[0, 1].tolist()
         ([0, 1], [2, 2, 2, 2])
     """
+    if not radius > 0 or n_samples < 1:
+        raise ValueError(f"need radius > 0 and n_samples >= 1, got {radius} and {n_samples}")
     _check_centres(centres, lengths)
     out = np.empty((*centres.shape, n_samples), np.int64)
-    bits = _bits(points).numpy().view(np.uint64)
-    _ball_batch(_np_points(points), bits, lengths.numpy(), centres.numpy(), _seed_hash(seed),
-                _radius2(radius), float(radius) * _CELL_SLACK, n_samples, out)
+    p, n, c = _np_points(points), lengths.numpy(), centres.numpy()
+    bits = p.view(np.uint32).astype(np.uint64)
+    args = (_seed_hash(seed), _radius2(radius), float(radius) * _CELL_SLACK, n_samples)
+    if len(n) == 1:  # on this thread, as in farthest_point_sample
+        _ball_one(p[0], bits[0], n[0], c[0], *args, out[0])
+    else:
+        _ball_batch(p, bits, n, c, *args, out)
     return torch.from_numpy(out)
 
 
@@ -297,8 +319,9 @@ def group(clouds: Tensor, k: int, radius: float, n_samples: int = 32,
     points, lengths = pack_valid(clouds)
     idx = farthest_point_sample(points, lengths, k)
     nbr = ball_query(points, lengths, idx, radius, n_samples, seed)
-    rows = torch.arange(points.shape[0])[:, None]
-    centres, neighbours = points[rows, idx], points[rows[..., None], nbr]
+    p, rows = points.numpy(), np.arange(len(points))[:, None]  # numpy, as in pack_valid
+    centres = torch.from_numpy(p[rows, idx.numpy()])
+    neighbours = torch.from_numpy(p[rows[..., None], nbr.numpy()])
     if clouds.dim() == 2:
         return centres[0], neighbours[0]
     return centres, neighbours
@@ -319,7 +342,7 @@ def point_keys(points: Tensor, seed: int = 0) -> Tensor:
         >>> bool(k[0] == k[1]), bool(k[0] == k[2]), bool((k >= 0).all())
         (True, False, True)
     """
-    bits = _bits(points)
+    bits = points.to(torch.float32).contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
     h = _splitmix64_torch(((bits[..., 0] << 32) | bits[..., 1]) ^ _seed_hash_signed(seed))
     return _srl(_splitmix64_torch(h ^ bits[..., 2]), 1)
 
@@ -383,11 +406,6 @@ def reference_ball_query(points: Tensor, lengths: Tensor, centres: Tensor, radiu
 
 def _np_points(points: Tensor) -> np.ndarray:
     return points.detach().to("cpu", torch.float32).contiguous().numpy()
-
-
-def _bits(points: Tensor) -> Tensor:
-    """Float32 bit patterns as non-negative int64 (the numba side reads them as uint64)."""
-    return points.to(torch.float32).contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
 
 
 def _radius2(radius: float) -> float:

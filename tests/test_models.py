@@ -1,0 +1,136 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model, preset, save_world_model
+from torchrl_pcjepa.models.objectives import sigreg
+
+from conftest import tiny_config as tiny
+
+
+@pytest.fixture(scope="module")
+def clouds():
+    env = make_env("tworoom", seed=0)
+    return torch.stack([env.reset()["point_cloud"] for _ in range(4)])
+
+
+def test_paper_preset_has_the_paper_sizes():
+    jepa = PointJEPA(preset("paper", "cube", "point-lewm", action_size=5))
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(jepa.encoder) == pytest.approx(5.5e6, rel=0.02)
+    assert count(jepa.predictor) == pytest.approx(10.8e6, rel=0.01)
+    c = jepa.cfg
+    assert (c.encoder.tokens, c.encoder.radius, c.encoder.scale) == (512, 0.03, 0.75)
+    assert (c.predictor.heads, c.predictor.head_dim, c.predictor.mlp, c.predictor.context) == (16, 64, 2048, 3)
+
+
+def test_encoder_ignores_point_order_and_sentinels(clouds):
+    enc = PointJEPA(tiny()).eval().encoder
+    cloud = clouds[0]
+    perm = cloud[torch.randperm(cloud.shape[0], generator=torch.Generator().manual_seed(1))]
+    padded = torch.cat([cloud, -torch.ones(500, 3)])
+    with torch.no_grad():
+        z = enc(cloud)
+        torch.testing.assert_close(enc(perm), z, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(enc(padded), z, atol=1e-5, rtol=1e-5)
+
+
+def test_latent_moves_when_the_agent_moves_a_centimetre():
+    env = make_env("tworoom")
+    enc = PointJEPA(preset("paper", "tworoom")).eval().encoder  # 256 balls: the agent is covered
+    with torch.no_grad():
+        a = enc(env.cloud_of(np.array([160.0, 150.0])))  # in the room the sensor looks into
+        b = enc(env.cloud_of(np.array([161.0, 150.0])))  # 1 px = 1 cm
+        c = enc(env.cloud_of(np.array([160.0, 150.0])))
+    assert torch.equal(a, c) and (a - b).abs().max() > 1e-6  # a change, not float noise: a == c
+
+
+@pytest.mark.parametrize("bad,msg", [(torch.zeros(2, 100, 2), "shape"),
+                                     (torch.full((100, 3), float("nan")), "NaN"),
+                                     (-torch.ones(1, 100, 3), "all-miss")])
+def test_bad_clouds_are_named(bad, msg):
+    enc = PointJEPA(tiny()).eval().encoder
+    with pytest.raises(ValueError, match=msg):
+        enc(bad)
+
+
+def test_sigreg_reproduces_its_calibration():
+    g = torch.Generator().manual_seed(0)
+    gauss = np.mean([float(sigreg(torch.randn(128, 192, generator=g), generator=g)) for _ in range(8)])
+    wide = np.mean([float(sigreg(2 * torch.randn(128, 192, generator=g), generator=g)) for _ in range(8)])
+    const = float(sigreg(torch.zeros(128, 192), generator=g))
+    assert gauss == pytest.approx(1.06, rel=0.1)
+    assert wide == pytest.approx(31.7, rel=0.1)
+    assert const > 45
+
+
+def _reacher_windows(steps, gen, b=6):
+    """Windows of the Reacher arm under random action blocks: the next frame follows from the actions."""
+    env = make_env("reacher")
+    rng = np.random.default_rng(int(torch.randint(1 << 30, (1,), generator=gen)))
+    clouds, acts = [], []
+    for _ in range(b):
+        start, goal = env.scene.sample_task(rng)
+        env.scene.reset_to(start, goal)
+        blocks = rng.uniform(-1, 1, (steps, 5, 2))
+        frames = []
+        for blk in blocks:
+            frames.append(env.cloud_of(env.scene.get_state()))
+            for a in blk:
+                env.scene.step(a)
+        clouds.append(torch.stack(frames))
+        acts.append(torch.from_numpy(blocks.reshape(steps, 10)).float())
+    return TensorDict({"point_cloud": torch.stack(clouds), "action": torch.stack(acts)}, [b, steps])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model,steps", [("point-lewm", 4), ("point-delta-jepa", 6)])
+def test_a_few_hundred_steps_cut_the_prediction_loss_without_collapse(model, steps):
+    torch.manual_seed(0)
+    jepa = PointJEPA(tiny("reacher", model))
+    gen = torch.Generator().manual_seed(0)
+    batches = [_reacher_windows(steps, gen) for _ in range(4)]
+    opt = torch.optim.AdamW(jepa.parameters(), lr=1e-3)
+    history = []
+    for i in range(200):
+        out = jepa.loss(batches[i % len(batches)])
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        history.append({k: float(v) for k, v in out.items() if k != "latents"})
+    first = np.mean([h["pred"] for h in history[:4]])
+    last = np.mean([h["pred"] for h in history[-4:]])
+    jepa.eval()
+    with torch.no_grad():
+        z = jepa.encode(batches[0]["point_cloud"]).reshape(-1, 32)
+    assert last < first / 5, (first, last)
+    assert z.std(0).min() > 1e-3 and z.std(0).mean() > 0.05  # latents still spread over the batch
+    if model == "point-lewm":
+        assert np.mean([h["sigreg"] for h in history[-4:]]) < 10
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path, clouds):
+    jepa = PointJEPA(tiny()).eval()
+    card = save_world_model(tmp_path / "m", jepa, [0.0, 0.0], [1.0, 1.0], step=3)
+    wm = load_world_model(card, env=make_env("tworoom"))
+    with torch.no_grad():
+        torch.testing.assert_close(wm.model.encode(clouds[:1]), jepa.encode(clouds[:1]))
+    td = wm.model.encoder_module()(TensorDict({"point_cloud": clouds[:2]}, [2]))
+    assert td["latent"].shape == (2, 32)
+    with pytest.raises(CheckpointError, match="trained on scene 'tworoom'"):
+        load_world_model(card, env=make_env("reacher"))
+    weights = tmp_path / "m.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_world_model(card)
+    (tmp_path / "other.json").write_text(json.dumps({"format": "something"}))
+    with pytest.raises(CheckpointError, match="not a torchrl-pcjepa-world-model"):
+        load_world_model(tmp_path / "other.json")
+    (tmp_path / "cut.json").write_text('{"format": "torchrl-pc')
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_world_model(tmp_path / "cut.json")
