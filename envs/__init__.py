@@ -10,6 +10,10 @@ import os
 if "DISPLAY" not in os.environ:
     os.environ.setdefault("MUJOCO_GL", "osmesa")
 
+# numba's kernels and torch each bring an OpenMP runtime; with both spinning while they wait, each
+# starves the other on a small machine (a paper-size CEM iteration ran 4× slower).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from envs.scene import Mount, Scene, oblique_mount  # noqa: E402
 
 __all__ = ["Mount", "Scene", "oblique_mount", "SCENES", "make_scene"]

@@ -85,6 +85,18 @@ def _cmd_train(args) -> None:
     print(json.dumps(row, indent=1))
 
 
+def _cmd_eval(args) -> None:
+    from torchrl_pcjepa.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(seeds=args.seeds, episodes=args.episodes, planner=args.planner, policy=args.policy,
+                     budget=args.budget)
+    s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers)
+    solve = f", mean solve {s['solve_seconds_mean']:.2f} s" if s["solve_seconds_mean"] else ""
+    print(f"{s['scene']} {args.policy if args.policy == 'random' else args.planner}: success "
+          f"{s['mean']:.1f} ± {s['sd']:.1f} % over {args.seeds} seeds × {args.episodes} episodes{solve}; "
+          f"results in {args.out}")
+
+
 def _bytes_per_frame(ds) -> float:
     from pathlib import Path
 
@@ -141,6 +153,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int)
     t.add_argument("--max-steps", type=int, default=None, help="stop early (the schedule is unchanged)")
     t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("eval", help="success rates on the paper's start-goal protocol")
+    e.add_argument("--data", required=True, help="dataset folder the start and goal frames come from")
+    e.add_argument("--ckpt", help="model.json of a trained world model (not needed for --policy random)")
+    e.add_argument("--policy", choices=["mpc", "random"], default="mpc")
+    e.add_argument("--planner", choices=["ours", "torchrl-cem", "mppi"], default="ours")
+    e.add_argument("--seeds", type=int, default=10)
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--budget", type=int, default=50, help="env steps per episode")
+    e.add_argument("--workers", type=int, default=1)
+    e.add_argument("--out", default="eval")
+    e.set_defaults(func=_cmd_eval)
     return p
 
 

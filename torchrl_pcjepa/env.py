@@ -65,6 +65,10 @@ class PointCloudEnv(EnvBase):
             target=Unbounded(shape=(t,), dtype=torch.float32),
             goal_target=Unbounded(shape=(t,), dtype=torch.float32),
         )
+        # The start and goal states are also inputs (TorchRL's set-state convention): transforms
+        # forward state-spec keys to the base env's reset.
+        self.state_spec = Composite(state=self.observation_spec["state"].clone(),
+                                    goal_state=self.observation_spec["goal_state"].clone())
         self.action_spec = Bounded(-1.0, 1.0, shape=(scene.action_dim,), dtype=torch.float32)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
         self.done_spec = Composite(

@@ -1,0 +1,115 @@
+"""``LatentCEM``: the paper's CEM (SPEC §8) as a TorchRL ``MPCPlannerBase``, computed directly.
+
+Same ``forward`` and keys as TorchRL's ``CEMPlanner`` (it writes ``action``, the first block, and
+``plan``, all of them), so the two are swappable. Instead of stepping a tensordict per candidate it
+rolls the predictor out on every candidate of every environment of a batch at once, under bf16
+autocast by default (the plans' terminal costs match fp32 within noise, see the planning benchmark),
+and the latents it reads are selected once per solve rather than copied per candidate.
+"""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.modules.planners import MPCPlannerBase
+
+from torchrl_pcjepa.planning.latent_env import LatentEnv, _valid_len
+
+__all__ = ["CEMConfig", "LatentCEM"]
+
+
+@dataclass
+class CEMConfig:
+    """SPEC §8: 300 samples, 30 iterations, top 30, horizon 5, N(0, 1) start, sample 0 the mean."""
+
+    samples: int = 300
+    iterations: int = 30
+    top_k: int = 30
+    horizon: int = 5
+    init_std: float = 1.0
+    precision: str = "bf16"  # or "fp32"
+    mppi_temperature: float | None = None  # None: elites refit by their plain mean and std
+    warm_start: bool = False
+
+
+class LatentCEM(MPCPlannerBase):
+    """Cross-entropy planning in a :class:`LatentEnv`'s latent space.
+
+    Examples:
+        >>> from torchrl_pcjepa.models import PointJEPA, preset
+        >>> env = LatentEnv(PointJEPA(preset("cpu", "tworoom")).eval(), torch.zeros(2), torch.ones(2))
+        >>> planner = LatentCEM(env, CEMConfig(samples=16, iterations=2, top_k=4), seed=0)
+        >>> td = env.initial_state(torch.zeros(96), torch.ones(96))
+        >>> planner(td)["plan"].shape
+        torch.Size([5, 10])
+    """
+
+    def __init__(self, env: LatentEnv, cfg: CEMConfig | None = None, seed: int = 0) -> None:
+        super().__init__(env=env, action_key="action")
+        self.cfg = cfg or CEMConfig()
+        if not 1 <= self.cfg.top_k <= self.cfg.samples:
+            raise ValueError(f"top_k must be in [1, samples], got {self.cfg.top_k}")
+        if self.cfg.top_k < 2 and self.cfg.mppi_temperature is None:
+            raise ValueError("top_k = 1 leaves no spread to refit the std from; use top_k >= 2")
+        self.generator = torch.Generator().manual_seed(seed)
+        self._warm: torch.Tensor | None = None
+        self.jepa = env.jepa
+        self.low, self.high = env.action_spec.space.low, env.action_spec.space.high
+
+    def reset(self) -> None:
+        """Forget the warm start (call between episodes)."""
+        self._warm = None
+
+    def terminal_cost(self, td: TensorDictBase, plans: torch.Tensor) -> torch.Tensor:
+        """``Σ_D (ẑ_{t+H} − z_g)²`` of plans ``(B, S, H, A)`` from the states in ``td`` (batch B)."""
+        b, s, h, a = plans.shape
+        ctx = td["latent_history"].shape[-2]
+        n = _valid_len(td["history_len"], ctx)
+        z = td["latent_history"][:, :n]
+        past = td["action_history"][:, : n - 1]
+        rep = lambda x: x.unsqueeze(1).expand(b, s, *x.shape[1:]).reshape(b * s, *x.shape[1:])  # noqa: E731
+        amp = (torch.autocast("cpu" if plans.device.type == "cpu" else "cuda", dtype=torch.bfloat16)
+               if self.cfg.precision == "bf16" else nullcontext())
+        with torch.no_grad(), amp:
+            final = self.jepa.rollout(rep(z), rep(past), plans.reshape(b * s, h, a))[:, -1]
+        goal = rep(td["goal_latent"])
+        return (final.float() - goal).square().sum(-1).reshape(b, s)
+
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        c = self.cfg
+        single = td.batch_dims == 0
+        td = td.unsqueeze(0) if single else td.reshape(-1)
+        b, a = td.shape[0], self.action_spec.shape[-1]
+        mean = torch.zeros(b, 1, c.horizon, a)
+        if c.warm_start and self._warm is not None and self._warm.shape[0] == b:
+            mean[:, :, :-1] = self._warm[:, None, 1:]
+        std = torch.full_like(mean, c.init_std)
+        for it in range(c.iterations):
+            eps = torch.randn(b, c.samples, c.horizon, a, generator=self.generator)
+            eps[:, 0] = 0  # sample 0 is the current mean
+            plans = torch.maximum(torch.minimum(mean + std * eps, self.high), self.low)
+            cost = self.terminal_cost(td, plans)
+            if not torch.isfinite(cost).all():
+                raise FloatingPointError(f"non-finite terminal cost at CEM iteration {it}")
+            if c.mppi_temperature is None:
+                elite = plans.gather(1, cost.topk(c.top_k, largest=False).indices[..., None, None]
+                                     .expand(b, c.top_k, c.horizon, a))
+                mean, std = elite.mean(1, keepdim=True), elite.std(1, keepdim=True)
+            else:
+                w = torch.softmax(-(cost - cost.min(1, keepdim=True).values) / c.mppi_temperature, 1)
+                w = w[..., None, None]
+                mean = (w * plans).sum(1, keepdim=True)
+                std = ((w * (plans - mean).square()).sum(1, keepdim=True)).sqrt()
+        plan = mean[:, 0]
+        if not torch.isfinite(plan).all():
+            raise FloatingPointError("non-finite planned actions after CEM")
+        self._warm = plan
+        self._plan = plan[0] if single else plan.reshape(*td.batch_size, c.horizon, a)
+        return self._plan[..., 0, :]
+
+    def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs) -> TensorDictBase:
+        out = super().forward(tensordict, tensordict_out, **kwargs)
+        return out.set("plan", self._plan)
