@@ -10,7 +10,7 @@ import numpy as np  # noqa: E402
 
 from torchrl_pcjepa.sensor import SENTINEL  # noqa: E402
 
-__all__ = ["plot_scan", "save_scan_png"]
+__all__ = ["plot_scan", "save_scan_png", "save_strip"]
 
 TITLES = {"tworoom": "Two-Room", "pusht": "Push-T", "reacher": "Reacher3D", "cube": "OGBench Cube"}
 
@@ -60,4 +60,17 @@ def save_scan_png(path, panels: list[tuple]) -> None:
         plot_scan(ax3, cloud, sensor, ground, f"{title}: range scan")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_strip(path, clouds: list[np.ndarray], sensor, title: str = "") -> None:
+    """A row of scans along a trajectory (one panel per executed block)."""
+    fig = plt.figure(figsize=(2.6 * len(clouds), 3))
+    for i, cloud in enumerate(clouds):
+        ax = fig.add_subplot(1, len(clouds), i + 1, projection="3d")
+        plot_scan(ax, cloud, sensor, None, f"step {5 * i}")
+        ax.set_axis_off()
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
     plt.close(fig)

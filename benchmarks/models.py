@@ -1,0 +1,79 @@
+"""Encoder and training-step speed of both presets on CPU, grouping against its reference, sizes.
+
+    python benchmarks/models.py [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import tracemalloc
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.models import PointJEPA, preset
+from torchrl_pcjepa.models.grouping import (ball_query, farthest_point_sample, pack_valid, reference_ball_query,
+                                            reference_fps)
+
+
+def _median(fn, repeats):
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return float(np.median(out))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=16)
+    args = ap.parse_args()
+    env = make_env("pusht", seed=0)
+    clouds = torch.stack([env.reset()["point_cloud"] for _ in range(args.batch)])
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    print("| preset | encoder params | predictor params | encoder fwd clouds/s | fwd+bwd clouds/s "
+          "| train step s (batch) | peak traced MB |")
+    print("|---|---|---|---|---|---|---|")
+    for name in ("cpu", "paper"):
+        jepa = PointJEPA(preset(name, "pusht"))
+        with torch.no_grad():
+            jepa.eval()
+            fwd = _median(lambda: jepa.encode(clouds), args.repeats)
+        jepa.train()
+        fb = _median(lambda: jepa.encoder(clouds).sum().backward(), args.repeats)
+        t = jepa.cfg.train.window
+        b = max(1, args.batch // t)
+        batch = TensorDict({"point_cloud": clouds[: b * t].reshape(b, t, -1, 3),
+                            "action": torch.randn(b, t, jepa.cfg.predictor.action_dim)}, [b, t])
+        opt = torch.optim.AdamW(jepa.parameters())
+
+        def step():
+            opt.zero_grad()
+            jepa(batch)["loss"].backward()
+            opt.step()
+
+        step()
+        tracemalloc.start()
+        st = _median(step, args.repeats)
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        print(f"| {name} | {count(jepa.encoder) / 1e6:.2f} M | {count(jepa.predictor) / 1e6:.2f} M "
+              f"| {args.batch / fwd:.0f} | {args.batch / fb:.0f} | {st:.2f} ({b}×{t} clouds) | {peak:.0f} |")
+    points, lengths = pack_valid(clouds)
+    g = preset("paper", "pusht").encoder
+    fast = _median(lambda: ball_query(points, lengths, farthest_point_sample(points, lengths, g.tokens),
+                                      g.radius, g.group_size), args.repeats)
+    ref = _median(lambda: reference_ball_query(points, lengths, reference_fps(points, lengths, g.tokens),
+                                               g.radius, g.group_size), 1)
+    print(f"\nFPS {g.tokens} + ball query, {args.batch} Push-T clouds: ours {1e3 * fast / args.batch:.2f} ms "
+          f"per cloud, straightforward reference {1e3 * ref / args.batch:.2f} ms per cloud, "
+          f"{ref / fast:.1f}x")
+
+
+if __name__ == "__main__":
+    main()

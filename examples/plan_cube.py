@@ -1,0 +1,68 @@
+"""Plan on the OGBench Cube scene with the world model this project ships, and show the result.
+
+    python examples/plan_cube.py [--ckpt checkpoints/cube-point-lewm-cpu.json] [--episodes 3]
+
+Each episode starts from a random task of the scene; the goal is the scan of the cube at its target.
+The latent MPC (our CEM on the world model's LatentEnv, through TorchRL's MultiAction) runs for the
+protocol's budget of 50 env steps and the executed trajectory's scans are saved as a PNG strip.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.models import load_world_model
+from torchrl_pcjepa.planning import CEMConfig, LatentEnv, LatentMPC, make_planner, mpc_env
+from torchrl_pcjepa.render import save_strip
+
+HERE = Path(__file__).resolve().parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ckpt", default=str(HERE.parent / "checkpoints" / "cube-point-lewm-cpu.json"))
+    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=30, help="CEM iterations (paper: 30)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="plan_cube.png")
+    args = ap.parse_args()
+
+    env = make_env("cube", seed=args.seed)
+    wm = load_world_model(args.ckpt, env=env)
+    latent = LatentEnv(wm.model, wm.action_mean, wm.action_std)
+    planner = make_planner("ours", latent, CEMConfig(iterations=args.iterations), seed=args.seed)
+    policy = LatentMPC(planner, wm.action_mean, wm.action_std)
+    menv = mpc_env(env, wm.model)
+    successes, frames = [], []
+    for ep in range(args.episodes):
+        policy.reset()
+        td = menv.reset()
+        start_cube = env.scene.get_state()[14:17].copy()
+        goal_cube = env.scene.goal_state[14:17]
+        clouds, ok = [td["point_cloud"]], False
+        for _ in range(10):  # 10 blocks of 5 actions = the 50-step budget
+            td = menv.step(policy(td))["next"]
+            clouds.append(td["point_cloud"])
+            if td["terminated"].item():
+                ok = True
+                break
+        dist = np.linalg.norm(env.scene.get_state()[14:17] - goal_cube)
+        successes.append(ok)
+        print(f"episode {ep}: {'success' if ok else 'no success'}; cube {np.linalg.norm(start_cube - goal_cube):.3f} m "
+              f"→ {dist:.3f} m from its target")
+        if ep == 0:
+            frames = clouds
+    print(f"success {sum(successes)}/{len(successes)}; CEM solve time median "
+          f"{np.median(policy.solve_times):.2f} s over {len(policy.solve_times)} solves")
+    save_strip(args.out, [c.numpy() for c in frames], env.sensor, title="OGBench Cube, episode 0")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    main()
