@@ -6,26 +6,16 @@
 from __future__ import annotations
 
 import argparse
-import time
 import tracemalloc
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 
+from timing import median_seconds
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import PointJEPA, preset
 from torchrl_pcjepa.models.grouping import (ball_query, farthest_point_sample, pack_valid, reference_ball_query,
                                             reference_fps)
-
-
-def _median(fn, repeats):
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return float(np.median(out))
 
 
 def main() -> None:
@@ -43,9 +33,9 @@ def main() -> None:
         jepa = PointJEPA(preset(name, "pusht"))
         with torch.no_grad():
             jepa.eval()
-            fwd = _median(lambda: jepa.encode(clouds), args.repeats)
+            fwd = median_seconds(lambda: jepa.encode(clouds), args.repeats)
         jepa.train()
-        fb = _median(lambda: jepa.encoder(clouds).sum().backward(), args.repeats)
+        fb = median_seconds(lambda: jepa.encoder(clouds).sum().backward(), args.repeats)
         t = jepa.cfg.train.window
         b = max(1, args.batch // t)
         batch = TensorDict({"point_cloud": clouds[: b * t].reshape(b, t, -1, 3),
@@ -59,16 +49,16 @@ def main() -> None:
 
         step()
         tracemalloc.start()
-        st = _median(step, args.repeats)
+        st = median_seconds(step, args.repeats)
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
         print(f"| {name} | {count(jepa.encoder) / 1e6:.2f} M | {count(jepa.predictor) / 1e6:.2f} M "
               f"| {args.batch / fwd:.0f} | {args.batch / fb:.0f} | {st:.2f} ({b}×{t} clouds) | {peak:.0f} |")
     points, lengths = pack_valid(clouds)
     g = preset("paper", "pusht").encoder
-    fast = _median(lambda: ball_query(points, lengths, farthest_point_sample(points, lengths, g.tokens),
+    fast = median_seconds(lambda: ball_query(points, lengths, farthest_point_sample(points, lengths, g.tokens),
                                       g.radius, g.group_size), args.repeats)
-    ref = _median(lambda: reference_ball_query(points, lengths, reference_fps(points, lengths, g.tokens),
+    ref = median_seconds(lambda: reference_ball_query(points, lengths, reference_fps(points, lengths, g.tokens),
                                                g.radius, g.group_size), 1)
     print(f"\nFPS {g.tokens} + ball query, {args.batch} Push-T clouds: ours {1e3 * fast / args.batch:.2f} ms "
           f"per cloud, straightforward reference {1e3 * ref / args.batch:.2f} ms per cloud, "

@@ -9,11 +9,10 @@ run; also the terminal cost our bf16 plan reaches against the fp32 plan of the s
 from __future__ import annotations
 
 import argparse
-import time
 
-import numpy as np
 import torch
 
+from timing import median_seconds
 from torchrl_pcjepa.models import PointJEPA, preset
 from torchrl_pcjepa.planning import CEMConfig, LatentEnv, make_planner
 
@@ -24,15 +23,6 @@ def _states(env, batch: int):
     td = torch.stack([env.initial_state(torch.randn(d, generator=g), torch.randn(d, generator=g))
                       for _ in range(batch)])
     return td[0] if batch == 1 else td
-
-
-def _median_s(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
 
 
 def main() -> None:
@@ -50,8 +40,8 @@ def main() -> None:
             td = _states(env, batch)
             ours = make_planner("ours", env, cfg, seed=0)
             stock = make_planner("torchrl-cem", env, cfg, seed=0)
-            t_ours = _median_s(lambda: ours(td.clone()), args.repeats)
-            t_stock = _median_s(lambda: stock(td.clone()), args.repeats)
+            t_ours = median_seconds(lambda: ours(td.clone()), args.repeats)
+            t_stock = median_seconds(lambda: stock(td.clone()), args.repeats)
             fp32 = make_planner("ours", env, CEMConfig(iterations=args.iterations, precision="fp32"), seed=0)
             tdb = td.unsqueeze(0) if batch == 1 else td
             plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(batch, 1, 5, -1)

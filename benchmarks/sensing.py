@@ -14,16 +14,8 @@ import time
 import numpy as np
 import torch
 
+from timing import median_seconds
 from torchrl_pcjepa import ENV_NAMES, make_env
-
-
-def _median_ms(fn, repeats: int = 5) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
 
 
 def bench_scene(name: str, frames: int, seed: int = 0) -> dict:
@@ -38,8 +30,8 @@ def bench_scene(name: str, frames: int, seed: int = 0) -> dict:
         for _ in range(3):
             scene.step(rng.uniform(-1, 1, scene.action_dim))
         data = scene.pose(scene.get_state())
-        ours.append(_median_ms(lambda: sensor.cast(data)))
-        plain.append(_median_ms(lambda: sensor.cast_plain(data)))
+        ours.append(1e3 * median_seconds(lambda: sensor.cast(data), 5))
+        plain.append(1e3 * median_seconds(lambda: sensor.cast_plain(data), 5))
         a, b = sensor.cast(data).dist, sensor.cast_plain(data).dist
         agree.append(np.mean(np.abs(a - b) <= 1e-3))
     o, p = float(np.median(ours)), float(np.median(plain))
