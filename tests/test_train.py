@@ -68,3 +68,18 @@ def test_two_gloo_processes_train_data_parallel(reacher_ds, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "rank 0 ok" in r.stdout and "rank 1 ok" in r.stdout
     assert load_world_model(tmp_path / "ddp" / "model.json").card["step"] == 4
+
+
+def test_saved_models_normalise_with_statistics_of_their_own_weights(reacher_ds, tmp_path):
+    from torchrl_pcjepa.data.windows import TrainingWindows
+
+    train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False)
+    model = load_world_model(tmp_path / "run" / "model.json").model
+    batch = TrainingWindows(reacher_ds, 4, "train", 8, seed=5).sample()
+    with torch.no_grad():
+        eval_pred = float(model.loss(batch)["pred"])
+        model.train()
+        train_pred = float(model.loss(batch)["pred"])
+    # BatchNorm's running averages after 6 steps still weigh their initial values by half; the
+    # calibrated statistics put eval-mode latents on the scale the model was trained on.
+    assert eval_pred == pytest.approx(train_pred, rel=0.5)

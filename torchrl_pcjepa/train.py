@@ -11,6 +11,7 @@ NCCL on GPUs, gloo on CPUs); rank 0 writes.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -29,7 +30,7 @@ from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
 from torchrl_pcjepa.models.objectives import sigreg
 
-__all__ = ["train", "collapse_monitor", "warmup_cosine"]
+__all__ = ["train", "calibrated", "collapse_monitor", "warmup_cosine"]
 
 
 def warmup_cosine(total: int, warmup: float):
@@ -57,6 +58,29 @@ def collapse_monitor(z: torch.Tensor) -> dict:
     g = torch.Generator(device=z.device).manual_seed(0)
     return {"latent_std_mean": float(std.mean()), "latent_std_min": float(std.min()),
             "sigreg": float(sigreg(z, generator=g)), "effective_rank": effective_rank(z)}
+
+
+def calibrated(model: PointJEPA, windows: TrainingWindows, batches: int = 8) -> PointJEPA:
+    """A copy in eval mode whose BatchNorm statistics are recomputed on ``batches`` training batches.
+
+    The projectors' running averages lag the batch statistics while the encoder still moves (at the
+    CPU preset's learning rate eval-mode losses were 10× the train-mode ones), so the latents a
+    planner sees are normalised with statistics of the weights being saved. The sampler and RNG
+    states are restored afterwards, so training continues unchanged.
+    """
+    m = copy.deepcopy(model)
+    for bn in m.modules():
+        if isinstance(bn, torch.nn.modules.batchnorm._BatchNorm):
+            bn.reset_running_stats()
+            bn.momentum = None  # a plain average over the calibration batches
+    state, rng = windows.sampler.generator.get_state(), torch.get_rng_state()
+    m.train()
+    with torch.no_grad():
+        for _ in range(batches):
+            m.loss(windows.sample().to(next(m.parameters()).device))
+    windows.sampler.generator.set_state(state)
+    torch.set_rng_state(rng)  # dropout drew from it
+    return m.eval()
 
 
 def _distributed() -> tuple[int, int]:
@@ -144,14 +168,14 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
             row = {"step": step, "epoch": step / steps_per_epoch, "lr": sched.get_last_lr()[0],
                    "grad_norm": float(grad), "seconds": time.time() - t0,
                    **{f"train_{k}": v.item() for k, v in losses.items() if k != "latents"},
-                   **_validate(model, val, val_batches, device, autocast)}
+                   **_validate(calibrated(model, windows), val, val_batches, device, autocast)}
             if rank == 0:
                 with open(log_path, "a") as f:
                     f.write(json.dumps(row) + "\n")
         if end_of_epoch or step % checkpoint_every == 0:
             rngs = _gather((windows.sampler.generator.get_state(), torch.get_rng_state()), world)
             if rank == 0:
-                _checkpoint(out, model, opt, sched, rngs, ds, cfg, step)
+                _checkpoint(out, model, opt, sched, rngs, ds, cfg, step, windows)
     bar.close()
     if world > 1:
         dist.barrier()
@@ -159,7 +183,6 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
 
 
 def _validate(model, val, batches, device, autocast) -> dict:
-    model.eval()
     sums: dict = {}
     zs = []
     gen_state = val.sampler.generator.get_state()
@@ -184,9 +207,9 @@ def _gather(obj, world: int) -> list:
     return out
 
 
-def _checkpoint(out, model, opt, sched, rngs, ds, cfg, step) -> None:
-    save_world_model(out / "model", model, ds.meta.action_mean, ds.meta.action_std, step=step,
-                     dataset=str(ds.folder))
+def _checkpoint(out, model, opt, sched, rngs, ds, cfg, step, windows) -> None:
+    save_world_model(out / "model", calibrated(model, windows), ds.meta.action_mean, ds.meta.action_std,
+                     step=step, dataset=str(ds.folder))
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "rngs": rngs, "encoder_calls": int(model.encoder.calls), "step": step,
              "config": cfg.to_dict()}
