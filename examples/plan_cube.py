@@ -59,7 +59,8 @@ def main() -> None:
             frames = clouds
     print(f"success {sum(successes)}/{len(successes)}; CEM solve time median "
           f"{np.median(policy.solve_times):.2f} s over {len(policy.solve_times)} solves")
-    save_strip(args.out, [c.numpy() for c in frames], env.sensor, title="OGBench Cube, episode 0")
+    save_strip(args.out, [c.numpy() for c in frames], env.sensor, env.scene.ground_geoms,
+               title="OGBench Cube, episode 0: scans after each block of 5 actions")
     print(f"wrote {args.out}")
 
 

@@ -63,12 +63,24 @@ def save_scan_png(path, panels: list[tuple]) -> None:
     plt.close(fig)
 
 
-def save_strip(path, clouds: list[np.ndarray], sensor, title: str = "") -> None:
-    """A row of scans along a trajectory (one panel per executed block)."""
-    fig = plt.figure(figsize=(2.6 * len(clouds), 3))
+def ground_mask(cloud_sensor: np.ndarray, sensor, ground_geoms) -> np.ndarray:
+    """Per ray, whether a return lies on the ground: it meets the static scene where the static
+    scan does (nothing moving in front) and that static geom is ground."""
+    static_dist, static_geom = sensor.static_scan()
+    rng = np.linalg.norm(cloud_sensor, axis=1)
+    valid = ~(cloud_sensor == SENTINEL).all(-1)
+    unoccluded = np.abs(rng - static_dist) < 1e-3
+    return valid & unoccluded & np.isin(static_geom, ground_geoms)
+
+
+def save_strip(path, clouds: list[np.ndarray], sensor, ground_geoms, title: str = "",
+               per_row: int = 6) -> None:
+    """Scans along a trajectory, one panel per executed block, ``per_row`` panels a row."""
+    rows = -(-len(clouds) // per_row)
+    fig = plt.figure(figsize=(2.8 * min(per_row, len(clouds)), 2.8 * rows))
     for i, cloud in enumerate(clouds):
-        ax = fig.add_subplot(1, len(clouds), i + 1, projection="3d")
-        plot_scan(ax, cloud, sensor, None, f"step {5 * i}")
+        ax = fig.add_subplot(rows, min(per_row, len(clouds)), i + 1, projection="3d")
+        plot_scan(ax, cloud, sensor, ground_mask(cloud, sensor, ground_geoms), f"step {5 * i}")
         ax.set_axis_off()
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
