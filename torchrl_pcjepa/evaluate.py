@@ -105,6 +105,11 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
         raise ValueError("--policy mpc needs --ckpt")
     if cfg.budget % 5:
         raise ValueError(f"the budget of {cfg.budget} env steps is not a whole number of 5-step blocks")
+    from torchrl_pcjepa.planning import CEMConfig
+
+    if 5 * CEMConfig().horizon > cfg.budget:
+        raise ValueError(f"the planning horizon of {5 * CEMConfig().horizon} env steps is longer than "
+                         f"the budget of {cfg.budget}")
     if cfg.policy == "mpc":
         from torchrl_pcjepa.models import load_world_model
 

@@ -70,7 +70,10 @@ class LatentCEM(MPCPlannerBase):
         n = _valid_len(td["history_len"], ctx)
         z = td["latent_history"][:, :n]
         past = td["action_history"][:, : n - 1]
-        rep = lambda x: x.unsqueeze(1).expand(b, s, *x.shape[1:]).reshape(b * s, *x.shape[1:])  # noqa: E731
+
+        def rep(x):  # the same state for every candidate
+            return x.unsqueeze(1).expand(b, s, *x.shape[1:]).reshape(b * s, *x.shape[1:])
+
         amp = (torch.autocast("cpu" if plans.device.type == "cpu" else "cuda", dtype=torch.bfloat16)
                if self.cfg.precision == "bf16" else nullcontext())
         with torch.no_grad(), amp:

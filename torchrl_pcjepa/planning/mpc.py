@@ -14,6 +14,8 @@ planners return one block, so they replan every block.
 
 from __future__ import annotations
 
+import time
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -127,8 +129,6 @@ class LatentMPC(TensorDictModuleBase):
             self.planner.reset()
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        import time
-
         if self._plan is None or self._next >= min(self.receding, self._plan.shape[-2]):
             t0 = time.perf_counter()
             out = self.planner(td.select(*LATENT_KEYS).clone())
