@@ -61,12 +61,20 @@ class PointJEPA(nn.Module):
         z = self.projector(self.encoder(clouds.reshape(-1, *clouds.shape[-2:])))
         return z.reshape(*lead, -1)
 
-    def predict(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Next latents for every position of a ``(B, T ≤ context, D)`` history and its action blocks."""
+    def _predictor_out(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         if actions.shape[-1] != self.cfg.predictor.action_dim:
             raise ValueError(f"action blocks must have {self.cfg.predictor.action_dim} values "
                              f"(5 × the scene's action size), got {actions.shape[-1]}")
-        return self.pred_proj(self.predictor(latents, self.action_embed(actions)))
+        return self.predictor(latents, self.action_embed(actions))
+
+    def predict(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Next latents for every position of a ``(B, T ≤ context, D)`` history and its action blocks."""
+        return self.pred_proj(self._predictor_out(latents, actions))
+
+    def predict_last(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The latent after the last frame only, ``(B, D)``: planning needs no other, and in eval mode
+        the projector treats positions independently."""
+        return self.pred_proj(self._predictor_out(latents, actions)[:, -1])
 
     def rollout(self, latents: torch.Tensor, actions: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
         """Autoregressive latents after each planned block: ``(B, H, D)``.
@@ -79,7 +87,7 @@ class PointJEPA(nn.Module):
         for h in range(plan.shape[1]):
             a = torch.cat([a, plan[:, h:h + 1]], 1)[:, -self.context:]
             z = z[:, -self.context:]
-            nxt = self.predict(z, a)[:, -1:]
+            nxt = self.predict_last(z, a)[:, None]
             out.append(nxt)
             z = torch.cat([z, nxt], 1)
         return torch.cat(out, 1)
@@ -138,4 +146,4 @@ class PredictNext(nn.Module):
         lead = latents.shape[:-2]
         z = latents.reshape(-1, *latents.shape[-2:])
         a = actions.reshape(-1, *actions.shape[-2:])
-        return self.jepa.predict(z, a)[:, -1].reshape(*lead, -1)
+        return self.jepa.predict_last(z, a).reshape(*lead, -1)

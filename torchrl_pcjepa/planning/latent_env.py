@@ -54,7 +54,7 @@ class LatentStep(nn.Module):
         z = latents.reshape(-1, ctx, latents.shape[-1])[:, :n]
         a = actions.reshape(-1, ctx, actions.shape[-1])[:, :n].clone()
         a[:, -1] = action.reshape(-1, action.shape[-1])
-        nxt = self.jepa.predict(z, a)[:, -1]
+        nxt = self.jepa.predict_last(z, a)
         g = goal.reshape(-1, goal.shape[-1])
         reward = (z[:, -1] - g).square().sum(-1) - (nxt - g).square().sum(-1)
         if not torch.isfinite(reward).all():
