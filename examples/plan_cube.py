@@ -2,9 +2,11 @@
 
     python examples/plan_cube.py [--ckpt checkpoints/cube-point-lewm-cpu.json] [--episodes 3]
 
-Each episode starts from a random task of the scene; the goal is the scan of the cube at its target.
-The latent MPC (our CEM on the world model's LatentEnv, through TorchRL's MultiAction) runs for the
-protocol's budget of 50 env steps and the executed trajectory's scans are saved as a PNG strip.
+Each episode follows the paper's protocol without needing a dataset: ogbench's scripted oracle (the
+data policy) runs an episode, and a frame of it and the frame 25 env steps later are the start and
+the goal, taken where the cube moves in between; the goal reaches the planner as its scan. The latent MPC (our CEM on the world model's
+LatentEnv, through TorchRL's MultiAction) then runs from the start for the protocol's budget of 50
+env steps, and the executed trajectory's scans are saved as a PNG strip.
 """
 
 from __future__ import annotations
@@ -14,6 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+
+from envs.policies import make_policy
 
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import load_world_model
@@ -21,6 +26,24 @@ from torchrl_pcjepa.planning import CEMConfig, LatentEnv, LatentMPC, make_planne
 from torchrl_pcjepa.render import save_strip
 
 HERE = Path(__file__).resolve().parent
+
+
+def protocol_task(scene, oracle, rng, offset: int = 25) -> tuple[np.ndarray, np.ndarray]:
+    """A frame of an oracle episode and the frame ``offset`` env steps later, chosen where the cube
+    moves more than the 4 cm success radius in between (elsewhere the task is already solved)."""
+    while True:
+        start, target = scene.sample_task(rng)
+        scene.reset_to(start, target)
+        oracle.reset(scene, rng)
+        states = [scene.get_state()]
+        for _ in range(200):
+            scene.step(oracle.act(scene, rng))
+            states.append(scene.get_state())
+        moves = [t for t in range(len(states) - offset)
+                 if np.linalg.norm(states[t + offset][14:17] - states[t][14:17]) > 0.04]
+        if moves:
+            t = moves[int(rng.integers(len(moves)))]
+            return states[t], states[t + offset]
 
 
 def main() -> None:
@@ -38,12 +61,14 @@ def main() -> None:
     planner = make_planner("ours", latent, CEMConfig(iterations=args.iterations), seed=args.seed)
     policy = LatentMPC(planner, wm.action_mean, wm.action_std)
     menv = mpc_env(env, wm.model)
+    oracle, rng = make_policy("cube"), np.random.default_rng(args.seed)
     successes, frames = [], []
     for ep in range(args.episodes):
+        start, goal = protocol_task(env.scene, oracle, rng)
         policy.reset()
-        td = menv.reset()
-        start_cube = env.scene.get_state()[14:17].copy()
-        goal_cube = env.scene.goal_state[14:17]
+        td = menv.reset(TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)},
+                                   []), set_state=True)
+        start_cube, goal_cube = start[14:17], goal[14:17]
         clouds, ok = [td["point_cloud"]], False
         for _ in range(10):  # 10 blocks of 5 actions = the 50-step budget
             td = menv.step(policy(td))["next"]
