@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import argparse
-import tracemalloc
+import resource
 
 import torch
 from tensordict import TensorDict
@@ -27,7 +27,7 @@ def main() -> None:
     clouds = torch.stack([env.reset()["point_cloud"] for _ in range(args.batch)])
     count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     print("| preset | encoder params | predictor params | encoder fwd clouds/s | fwd+bwd clouds/s "
-          "| train step s (batch) | peak traced MB |")
+          "| train step s (batch) | process peak RSS MB |")
     print("|---|---|---|---|---|---|---|")
     for name in ("cpu", "paper"):
         jepa = PointJEPA(preset(name, "pusht"))
@@ -48,10 +48,8 @@ def main() -> None:
             opt.step()
 
         step()
-        tracemalloc.start()
         st = median_seconds(step, args.repeats)
-        peak = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the process so far
         print(f"| {name} | {count(jepa.encoder) / 1e6:.2f} M | {count(jepa.predictor) / 1e6:.2f} M "
               f"| {args.batch / fwd:.0f} | {args.batch / fb:.0f} | {st:.2f} ({b}×{t} clouds) | {peak:.0f} |")
     points, lengths = pack_valid(clouds)

@@ -2,14 +2,15 @@
 
 Same ``forward`` and keys as TorchRL's ``CEMPlanner`` (it writes ``action``, the first block, and
 ``plan``, all of them), so the two are swappable. Instead of stepping a tensordict per candidate it
-rolls the predictor out on every candidate of every environment of a batch at once, under bf16
-autocast by default (the plans' terminal costs match fp32 within noise, see the planning benchmark),
-and the latents it reads are selected once per solve rather than copied per candidate.
+rolls the predictor out on every candidate of every environment of a batch at once, by default with
+a bfloat16 copy of the model made once (no per-call weight casts; the plans' terminal costs match
+fp32's, see the planning benchmark), and the latents it reads are selected once per solve rather
+than copied per candidate.
 """
 
 from __future__ import annotations
 
-from contextlib import nullcontext
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -30,7 +31,7 @@ class CEMConfig:
     top_k: int = 30
     horizon: int = 5
     init_std: float = 1.0
-    precision: str = "bf16"  # or "fp32"
+    precision: str = "bf16"  # or "fp32": the dtype of the rollouts
     mppi_temperature: float | None = None  # None: elites refit by their plain mean and std
     warm_start: bool = False
 
@@ -57,6 +58,8 @@ class LatentCEM(MPCPlannerBase):
         self.generator = torch.Generator().manual_seed(seed)
         self._warm: torch.Tensor | None = None
         self.jepa = env.jepa
+        self._rollout_model = (copy.deepcopy(env.jepa).to(torch.bfloat16).eval()
+                               if self.cfg.precision == "bf16" else env.jepa)
         self.low, self.high = env.action_spec.space.low, env.action_spec.space.high
 
     def reset(self) -> None:
@@ -74,10 +77,10 @@ class LatentCEM(MPCPlannerBase):
         def rep(x):  # the same state for every candidate
             return x.unsqueeze(1).expand(b, s, *x.shape[1:]).reshape(b * s, *x.shape[1:])
 
-        amp = (torch.autocast("cpu" if plans.device.type == "cpu" else "cuda", dtype=torch.bfloat16)
-               if self.cfg.precision == "bf16" else nullcontext())
-        with torch.no_grad(), amp:
-            final = self.jepa.rollout(rep(z), rep(past), plans.reshape(b * s, h, a))[:, -1]
+        m = self._rollout_model
+        dt = next(m.parameters()).dtype
+        with torch.no_grad():
+            final = m.rollout(rep(z).to(dt), rep(past).to(dt), plans.reshape(b * s, h, a).to(dt))[:, -1]
         goal = rep(td["goal_latent"])
         return (final.float() - goal).square().sum(-1).reshape(b, s)
 
