@@ -1,7 +1,10 @@
 """One CEM solve (300 × 30 × H5): our LatentCEM against TorchRL's CEMPlanner on the same LatentEnv.
 
-Paper-size and CPU-size predictors, batch of 1 and of 8 environments, medians over repeats in one
-run; also the terminal cost our bf16 plan reaches against the fp32 plan of the same seed.
+The paper-size predictor (random weights, with random AdaLN conditioning: an untrained predictor
+ignores its actions, which would make every plan cost the same) and the CPU-size Cube model this
+project ships; batches of 1 and 8 environments; a history of 1 latent (an episode's first solve)
+and of 3 (every later one). Medians over repeats in one run, and the terminal cost (under fp32) of
+our default bf16 plan against the fp32 plan of the same seed.
 
     python benchmarks/planning.py [--repeats 3] [--iterations 30]
 """
@@ -9,20 +12,38 @@ run; also the terminal cost our bf16 plan reaches against the fp32 plan of the s
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 
 from timing import median_seconds
-from torchrl_pcjepa.models import PointJEPA, preset
+from torchrl_pcjepa.models import PointJEPA, load_world_model, preset
 from torchrl_pcjepa.planning import CEMConfig, LatentEnv, make_planner
 
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "cube-point-lewm-cpu.json"
 
-def _states(env, batch: int):
-    d = env.observation_spec["goal_latent"].shape[-1]
+
+def _models():
+    jepa = PointJEPA(preset("paper", "cube", action_size=5)).eval()
     g = torch.Generator().manual_seed(0)
-    td = torch.stack([env.initial_state(torch.randn(d, generator=g), torch.randn(d, generator=g))
-                      for _ in range(batch)])
-    return td[0] if batch == 1 else td
+    with torch.no_grad():
+        for blk in jepa.predictor.blocks:
+            blk.ada[1].weight.copy_(torch.randn(blk.ada[1].weight.shape, generator=g) * 0.02)
+    yield "paper (random)", LatentEnv(jepa, torch.zeros(5), torch.ones(5))
+    wm = load_world_model(SHIPPED)
+    yield "cpu (shipped Cube)", LatentEnv(wm.model, wm.action_mean, wm.action_std)
+
+
+def _states(env, batch: int, history: int):
+    d, a = env.observation_spec["goal_latent"].shape[-1], env.action_spec.shape[-1]
+    g = torch.Generator().manual_seed(0)
+    tds = []
+    for _ in range(batch):
+        td = env.initial_state(torch.randn(d, generator=g), torch.randn(d, generator=g))
+        td["latent_history"][:history] = torch.randn(history, d, generator=g)
+        td["action_history"][:history - 1] = torch.randn(history - 1, a, generator=g)
+        tds.append(td.set("history_len", torch.full((1,), history)))
+    return tds[0] if batch == 1 else torch.stack(tds)
 
 
 def main() -> None:
@@ -30,26 +51,27 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=30)
     args = ap.parse_args()
-    print("| predictor | batch | ours s/solve | TorchRL CEMPlanner s/solve | ratio | bf16 / fp32 terminal cost |")
-    print("|---|---|---|---|---|---|")
-    for size in ("paper", "cpu"):
-        jepa = PointJEPA(preset(size, "tworoom")).eval()
-        env = LatentEnv(jepa, torch.zeros(2), torch.ones(2))
-        cfg = CEMConfig(iterations=args.iterations)
+    print("| predictor | batch | history | ours s/solve | TorchRL CEMPlanner s/solve | ratio "
+          "| terminal cost, bf16 / fp32 plan |")
+    print("|---|---|---|---|---|---|---|")
+    cfg = CEMConfig(iterations=args.iterations)
+    fp32_cfg = CEMConfig(iterations=args.iterations, precision="fp32")
+    for name, env in _models():
         for batch in (1, 8):
-            td = _states(env, batch)
-            ours = make_planner("ours", env, cfg, seed=0)
-            stock = make_planner("torchrl-cem", env, cfg, seed=0)
-            t_ours = median_seconds(lambda: ours(td.clone()), args.repeats)
-            t_stock = median_seconds(lambda: stock(td.clone()), args.repeats)
-            fp32 = make_planner("ours", env, CEMConfig(iterations=args.iterations, precision="fp32"), seed=0)
-            tdb = td.unsqueeze(0) if batch == 1 else td
-            plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(batch, 1, 5, -1)
-            plan32 = fp32(td.clone())["plan"].reshape(batch, 1, 5, -1)
-            c16 = fp32.terminal_cost(tdb, plan16).mean()
-            c32 = fp32.terminal_cost(tdb, plan32).mean()
-            print(f"| {size} | {batch} | {t_ours:.2f} | {t_stock:.2f} | {t_stock / t_ours:.1f}x "
-                  f"| {float(c16):.3f} / {float(c32):.3f} |", flush=True)
+            for history in (1, 3):
+                td = _states(env, batch, history)
+                ours = make_planner("ours", env, cfg, seed=0)
+                stock = make_planner("torchrl-cem", env, cfg, seed=0)
+                t_ours = median_seconds(lambda: ours(td.clone()), args.repeats)
+                t_stock = median_seconds(lambda: stock(td.clone()), args.repeats)
+                fp32 = make_planner("ours", env, fp32_cfg, seed=0)
+                tdb = td.unsqueeze(0) if batch == 1 else td
+                plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(batch, 1, 5, -1)
+                plan32 = fp32(td.clone())["plan"].reshape(batch, 1, 5, -1)
+                c16 = fp32.terminal_cost(tdb, plan16).mean()
+                c32 = fp32.terminal_cost(tdb, plan32).mean()
+                print(f"| {name} | {batch} | {history} | {t_ours:.2f} | {t_stock:.2f} "
+                      f"| {t_stock / t_ours:.1f}x | {float(c16):.3f} / {float(c32):.3f} |", flush=True)
 
 
 if __name__ == "__main__":

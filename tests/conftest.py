@@ -2,6 +2,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import preset
@@ -28,3 +29,14 @@ def tiny_config(scene="tworoom", model="point-lewm", action_size=2):
     cfg.objective = dataclasses.replace(cfg.objective, decoder_depth=1, decoder_heads=2,
                                         decoder_head_dim=16, decoder_ffn=64, sigreg_projections=64)
     return cfg
+
+
+def condition(jepa, seed=0, scale=0.1):
+    """Random AdaLN conditioning: an untrained predictor is the identity on its input (zero-init
+    gates), so actions would not change its predictions and every plan would cost the same."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for blk in jepa.predictor.blocks:
+            for p in blk.ada.parameters():
+                p.copy_(torch.randn(p.shape, generator=g) * scale)
+    return jepa

@@ -49,3 +49,33 @@ def test_bad_protocols_are_named(ds, tmp_path):
         evaluate(ds.folder, EvalConfig(budget=20, policy="random"), progress=False)
     with pytest.raises(ValueError, match="needs --ckpt"):
         evaluate(ds.folder, EvalConfig(), progress=False)
+
+
+def test_a_killed_evaluation_resumes_from_its_journal(ds, tmp_path, monkeypatch):
+    import torchrl_pcjepa.evaluate as ev
+
+    cfg = EvalConfig(seeds=2, episodes=3, policy="random")
+    full = evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)
+    header, *episodes = (tmp_path / "a" / "episodes.jsonl").read_text().splitlines(keepends=True)
+    assert len(episodes) == 6
+    kept = [json.loads(e) for e in episodes[:2]]
+    for e in kept:  # flipped, so that the summary shows it read them instead of rerunning them
+        e["success"] = not e["success"]
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "episodes.jsonl").write_text(
+        header + "".join(json.dumps(e) + "\n" for e in kept) + episodes[2][:9])  # killed mid-line
+    ran = []
+    real = ev.run_episode
+    monkeypatch.setattr(ev, "run_episode", lambda *a: ran.append(a[-1]) or real(*a))
+    resumed = evaluate(ds.folder, cfg, out=tmp_path / "b", progress=False)
+    assert ran == [2, 1000, 1001, 1002]  # only the episodes the journal lacks
+    outcomes = {e["episode"]: e["success"] for e in map(json.loads, episodes)}
+    outcomes.update({e["episode"]: e["success"] for e in kept})
+    expect = [100 * np.mean([outcomes[1000 * s + i] for i in range(3)]) for s in range(2)]
+    assert resumed["per_seed"] == pytest.approx(expect)
+    assert full["episodes"] == resumed["episodes"] == 6
+    lines = (tmp_path / "b" / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 7 and all(json.loads(x) for x in lines)  # the partial line is gone
+    with pytest.raises(ValueError, match="another run .*config"):
+        evaluate(ds.folder, EvalConfig(seeds=3, episodes=3, policy="random"), out=tmp_path / "b",
+                 progress=False)

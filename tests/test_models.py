@@ -9,7 +9,7 @@ from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model, preset, save_world_model
 from torchrl_pcjepa.models.objectives import sigreg
 
-from conftest import tiny_config as tiny
+from conftest import condition, tiny_config as tiny
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +133,30 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, clouds):
     (tmp_path / "cut.json").write_text('{"format": "torchrl-pc')
     with pytest.raises(CheckpointError, match="truncated"):
         load_world_model(tmp_path / "cut.json")
+
+
+@pytest.mark.parametrize("history", [1, 2, 3, 4])
+def test_candidate_rollout_equals_the_plain_rollout(history):
+    jepa = condition(PointJEPA(tiny(action_size=2)).eval(), seed=history)
+    g = torch.Generator().manual_seed(0)
+    z, a = torch.randn(2, history, 32, generator=g), torch.randn(2, history - 1, 10, generator=g)
+    plans = torch.randn(2, 5, 6, 10, generator=g)
+    with torch.no_grad():
+        fast = jepa.rollout_candidates(z, a, plans)
+        rep = lambda x: x.repeat_interleave(5, 0)  # noqa: E731
+        plain = jepa.rollout(rep(z), rep(a), plans.reshape(10, 6, 10)).reshape(2, 5, 6, 32)
+    assert (plain[:, 0] - plain[:, 1]).abs().max() > 1e-2  # the candidates' futures differ
+    torch.testing.assert_close(fast, plain, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="needs"):
+        jepa.rollout_candidates(z, a[:, :0] if history > 1 else torch.zeros(2, 1, 10), plans)
+
+
+def test_bf16_candidate_rollout_stays_close_to_fp32():
+    jepa = condition(PointJEPA(preset("cpu", "tworoom")).eval())
+    g = torch.Generator().manual_seed(0)
+    z, a, plans = (torch.randn(1, 3, 96, generator=g), torch.randn(1, 2, 10, generator=g),
+                   torch.randn(1, 16, 5, 10, generator=g))
+    with torch.no_grad():
+        ref = jepa.rollout_candidates(z, a, plans)
+        low = jepa.to(torch.bfloat16).rollout_candidates(z.bfloat16(), a.bfloat16(), plans.bfloat16())
+    assert ((low.float() - ref).norm(dim=-1) / ref.norm(dim=-1)).max() < 0.05

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import condition, tiny_config
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import PointJEPA
 from torchrl_pcjepa.planning import CEMConfig, LatentEnv, LatentMPC, make_planner, mpc_env
@@ -16,7 +16,7 @@ SMALL = CEMConfig(samples=32, iterations=3, top_k=6, precision="fp32")
 @pytest.fixture(scope="module")
 def latent_env():
     torch.manual_seed(0)
-    jepa = PointJEPA(tiny_config("tworoom")).eval()
+    jepa = condition(PointJEPA(tiny_config("tworoom")).eval())
     return LatentEnv(jepa, torch.tensor([0.1, -0.2]), torch.tensor([0.5, 0.8]))
 
 
@@ -56,6 +56,7 @@ def test_reward_sum_ranks_like_the_terminal_cost(latent_env):
             total += t["next", "reward"].item()
             t = t["next"]
         returns.append(total)
+    assert cost.std() > 1e-3 * cost.mean()  # the plans differ, so the ranking says something
     assert torch.equal(torch.tensor(returns).argsort(descending=True), cost.argsort())
 
 
@@ -118,3 +119,14 @@ def test_mpc_loop_runs_on_the_real_env_and_memory_stays_flat(latent_env):
     assert len(policy.solve_times) == 12 * 2  # receding horizon 5 blocks: two solves per 50 steps
     assert rss[-1] - rss[2] < 50_000  # kB: no growth with replans
     assert np.isfinite(env.scene.get_state()).all()
+
+
+def test_an_episode_plans_the_same_whatever_ran_before_it(latent_env):
+    mean, std = torch.tensor([0.1, -0.2]), torch.tensor([0.5, 0.8])
+    policy = LatentMPC(make_planner("ours", latent_env, SMALL), mean, std)
+    policy.reset(seed=7)
+    first = policy(_state(latent_env).clone())["action_block"]
+    policy.reset(seed=3)
+    policy(_state(latent_env, 2).clone())  # another episode in between, as in an evaluation worker
+    policy.reset(seed=7)
+    assert torch.equal(policy(_state(latent_env).clone())["action_block"], first)

@@ -4,7 +4,10 @@ Per seed, start rows are drawn once from the dataset among frames whose episode 
 steps further; the goal is that later frame (its state for the success rule, its cloud encoded as the
 goal latent). Every model, planner and the Random baseline see the same lists for the same seeds.
 An episode starts from the start state, runs for a budget of 50 env steps (blocks of 5 raw actions,
-replanning every 5 blocks) and succeeds when the env reports ``terminated`` at any step.
+replanning every 5 blocks) and succeeds when the env reports ``terminated`` at any step. Each
+episode is seeded by its own number, so its outcome depends neither on the worker that runs it nor
+on the episodes before it; with an output folder every finished episode is journaled there, and a
+run that was killed resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import concurrent.futures as cf
 import csv
 import json
 import multiprocessing as mp
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -88,7 +92,7 @@ def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.n
             if td["terminated"].item():
                 return True, []
         return False, []
-    policy.reset()
+    policy.reset(seed)
     policy.solve_times = []
     td = env.reset(td, set_state=True)
     for _ in range(cfg.budget // 5):
@@ -116,30 +120,39 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
         card = load_world_model(ckpt).card
         if card["scene"] != ds.scene:
             raise ValueError(f"checkpoint was trained on scene {card['scene']!r}, the dataset is {ds.scene!r}")
+    if cfg.episodes > 1000:
+        raise ValueError(f"{cfg.episodes} episodes per seed: at most 1000 (episode seeds are 1000·seed + index)")
     tasks = []
     for seed in range(cfg.seeds):
         for e, (s, g) in enumerate(start_goal_pairs(ds, seed, cfg.episodes, cfg.goal_offset)):
             tasks.append((seed, ds.frames["state"][s].numpy(), ds.frames["state"][g].numpy(), 1000 * seed + e))
-    results = {seed: [] for seed in range(cfg.seeds)}
-    times: list[float] = []
-    bar = tqdm(total=len(tasks), desc=f"evaluating {cfg.policy if cfg.policy == 'random' else cfg.planner}",
+    journal = None if out is None else _Journal(Path(out), {
+        "scene": ds.scene, "data": str(Path(data).resolve()),
+        "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg)})
+    done = {} if journal is None else journal.done
+    todo = [t for t in tasks if t[3] not in done]
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo),
+               desc=f"evaluating {cfg.policy if cfg.policy == 'random' else cfg.planner}",
                disable=not progress)
     ckpt = None if ckpt is None else str(ckpt)
-    args = [[ckpt] * len(tasks), [ds.scene] * len(tasks), [cfg] * len(tasks), [t[1] for t in tasks],
-            [t[2] for t in tasks], [t[3] for t in tasks]]
-    if workers > 1:
+    args = [[ckpt] * len(todo), [ds.scene] * len(todo), [cfg] * len(todo), [t[1] for t in todo],
+            [t[2] for t in todo], [t[3] for t in todo]]
+    if workers > 1 and todo:
         pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
         outcomes = pool.map(run_episode, *args)
     else:
         pool, outcomes = None, map(run_episode, *args)
-    for (seed, *_), (ok, ts) in zip(tasks, outcomes):
-        results[seed].append(bool(ok))
-        times += ts
+    for (*_, number), (ok, ts) in zip(todo, outcomes):
+        done[number] = (bool(ok), ts)
+        if journal is not None:
+            journal.append(number, bool(ok), ts)
         bar.update(1)
-        bar.set_postfix(success=f"{np.mean([x for r in results.values() for x in r]):.2f}")
+        bar.set_postfix(success=f"{np.mean([x[0] for x in done.values()]):.2f}")
     if pool is not None:
         pool.shutdown()
     bar.close()
+    results = {seed: [done[t[3]][0] for t in tasks if t[0] == seed] for seed in range(cfg.seeds)}
+    times = [x for t in tasks for x in done[t[3]][1]]
     rates = [100 * float(np.mean(results[s])) for s in range(cfg.seeds)]
     summary = {"scene": ds.scene, "checkpoint": ckpt, "config": asdict(cfg), "per_seed": rates,
                "mean": float(np.mean(rates)), "sd": float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
@@ -147,6 +160,41 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     if out is not None:
         _write(Path(out), summary)
     return summary
+
+
+class _Journal:
+    """``episodes.jsonl``: the run's identity on the first line, then one line per finished episode,
+    flushed to disk as it comes; a line cut short by a kill is dropped on resume."""
+
+    def __init__(self, out: Path, header: dict) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        self.path, self.done = out / "episodes.jsonl", {}
+        if self.path.exists():
+            raw = self.path.read_bytes()
+            whole = raw.rfind(b"\n") + 1  # a kill mid-write leaves a partial last line
+            lines = raw[:whole].decode().splitlines()
+            if lines:
+                theirs = json.loads(lines[0])
+                if theirs != header:
+                    diff = sorted(k for k in header if theirs.get(k) != header[k])
+                    raise ValueError(f"{out} holds an evaluation of another run (different "
+                                     f"{', '.join(diff)}); use another --out or delete {self.path}")
+                for line in lines[1:]:
+                    e = json.loads(line)
+                    self.done[e["episode"]] = (e["success"], e["solve_seconds"])
+                with open(self.path, "r+b") as f:
+                    f.truncate(whole)
+                return
+        self._write_line(header, mode="w")
+
+    def append(self, number: int, success: bool, solve_seconds: list[float]) -> None:
+        self._write_line({"episode": number, "success": success, "solve_seconds": solve_seconds})
+
+    def _write_line(self, record: dict, mode: str = "a") -> None:
+        with open(self.path, mode) as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def _write(out: Path, summary: dict) -> None:

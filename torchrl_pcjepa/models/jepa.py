@@ -92,6 +92,53 @@ class PointJEPA(nn.Module):
             z = torch.cat([z, nxt], 1)
         return torch.cat(out, 1)
 
+    def rollout_candidates(self, latents: torch.Tensor, actions: torch.Tensor,
+                           plans: torch.Tensor) -> torch.Tensor:
+        """:meth:`rollout` of ``S`` candidate plans per history at once: ``(B, S, H, D)``.
+
+        ``latents (B, T, D)`` and ``actions (B, T − 1, A)`` are each history, ``plans (B, S, H, A)``
+        its candidates. Equal to :meth:`rollout` on the histories repeated ``S`` times, with less
+        work: the positions that hold only history are computed once per history, not per
+        candidate; while the window grows, the keys and values of earlier positions are reused
+        (their time slots have not moved); each block's action conditioning is computed once per
+        block of actions; and the last transformer block runs for the newest position only.
+        """
+        b, s, horizon, _ = plans.shape
+        ctx, pred = self.context, self.predictor
+        if actions.shape[1] != latents.shape[1] - 1:
+            raise ValueError(f"a history of {latents.shape[1]} latents needs {latents.shape[1] - 1} "
+                             f"action blocks, got {actions.shape[1]}")
+        n = min(latents.shape[1], ctx)  # the window never looks further back than the context
+        latents, actions = latents[:, latents.shape[1] - n:], actions[:, actions.shape[1] - n + 1:]
+
+        def mods(blocks):  # each transformer block's AdaLN terms of these action blocks
+            cond = self.action_embed(blocks)
+            return [blk.ada(cond) for blk in pred.blocks]
+
+        past_mods = mods(actions) if n > 1 else None
+        plan_mods = mods(plans.reshape(b * s, horizon, -1))
+        latest = latents[:, -1].repeat_interleave(s, 0)
+        out, cache, start = [], None, -1
+        for h in range(horizon):
+            end = n + h  # frames 0 … end − 1 exist: n of history, then h predicted
+            first = max(0, end - ctx)
+            todo = range(first, end) if first != start else range(end - 1, end)
+            if first != start:  # the window slid (or this is the first step): its cache is stale
+                cache, start = None, first
+            shared = [j for j in todo if j < n - 1]  # history frames with executed actions
+            if shared:
+                lo, hi = shared[0], shared[-1] + 1
+                x = latents[:, lo:hi] + pred.time[:, lo - first:hi - first]
+                _, cache = pred.extend(x, [m[:, lo:hi] for m in past_mods])
+                cache = [(k.repeat_interleave(s, 0), v.repeat_interleave(s, 0)) for k, v in cache]
+            own = [j for j in todo if j >= n - 1]  # frames paired with a planned block
+            frames = torch.stack([latest if j == n - 1 else out[j - n] for j in own], 1)
+            x = frames + pred.time[:, own[0] - first:own[-1] + 1 - first]
+            y, cache = pred.extend(x, [m[:, own[0] - n + 1:own[-1] - n + 2] for m in plan_mods],
+                                   cache, last_only=True)
+            out.append(self.pred_proj(y[:, -1]))
+        return torch.stack(out, 1).reshape(b, s, horizon, -1)
+
     def forward(self, batch: TensorDict) -> dict[str, torch.Tensor]:
         """The training losses of a batch of windows (what DDP wraps); see :meth:`loss`."""
         return self.loss(batch)

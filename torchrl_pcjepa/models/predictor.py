@@ -61,17 +61,51 @@ class AdaLNBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def attend(self, x: torch.Tensor) -> torch.Tensor:
-        b, t, _ = x.shape
-        q, k, v = self.qkv(x).view(b, t, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        return self.out(y.transpose(1, 2).reshape(b, t, -1))
-
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        s1, c1, g1, s2, c2, g2 = self.ada(cond).chunk(6, -1)
-        x = x + g1 * self.attend(_modulate(self.norm1(x), s1, c1))
-        return x + g2 * self.mlp(_modulate(self.norm2(x), s2, c2))
+        return self.extend(x, self.ada(cond), fused=True)[0]
+
+    def extend(self, x: torch.Tensor, mod: torch.Tensor, past=None, last_only: bool = False,
+               fused: bool = False):
+        """New tokens ``x (N, t, W)`` after ``past`` cached keys and values: ``(x', (k, v))``.
+
+        ``mod (N, t, 6W)`` is ``self.ada`` of the tokens' conditions, which depend on the action
+        alone, so a rollout computes them once per block. The returned keys and values cover the
+        past and the new tokens. With ``last_only`` only the newest token's output is computed
+        (the others still contribute keys and values): the last block of a planning step needs
+        nothing else. ``fused`` uses PyTorch's fused attention (training: dropout, GPUs, no cache);
+        otherwise the product is written out, which on CPU is about 5× faster in bfloat16 for the
+        handful of tokens a planning window holds, and takes the offset causal mask a cache needs.
+        """
+        n, t, _ = x.shape
+        s1, c1, rest = mod.split([x.shape[-1], x.shape[-1], 4 * x.shape[-1]], -1)
+        q, k, v = (self.qkv(_modulate(self.norm1(x), s1, c1))
+                   .view(n, t, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4))
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        if last_only:
+            x, q, rest = x[:, -1:], q[:, :, -1:], rest[:, -1:]
+        if fused:
+            if past is not None or last_only:
+                raise ValueError("the fused attention path takes neither a cache nor last_only")
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal,
+                                               dropout_p=self.dropout if self.training else 0.0)
+        else:
+            y = _attention(q, k, v, self.causal, self.dropout if self.training else 0.0)
+        g1, s2, c2, g2 = rest.chunk(4, -1)
+        x = x + g1 * self.out(y.transpose(1, 2).reshape(n, q.shape[2], -1))
+        return x + g2 * self.mlp(_modulate(self.norm2(x), s2, c2)), (k, v)
+
+
+def _attention(q, k, v, causal: bool, dropout: float) -> torch.Tensor:
+    """Softmax attention of queries that are the last ``q.shape[-2]`` of the ``k.shape[-2]`` positions."""
+    tq, tk = q.shape[-2], k.shape[-2]
+    scores = (q @ k.transpose(-1, -2)) * q.shape[-1] ** -0.5
+    if causal and tq > 1:
+        keep = torch.ones(tq, tk, dtype=torch.bool, device=q.device).tril(tk - tq)
+        scores = scores.masked_fill(~keep, float("-inf"))
+    # The softmax is tiny (tk ≤ context); doing it in fp32 keeps bf16 rollouts close to fp32 ones.
+    w = F.dropout(scores.float().softmax(-1), dropout).to(v.dtype)
+    return w @ v
 
 
 class Predictor(nn.Module):
@@ -104,3 +138,18 @@ class Predictor(nn.Module):
         for blk in self.blocks:
             x = blk(x, actions)
         return self.norm(x)
+
+    def extend(self, x: torch.Tensor, mods: list[torch.Tensor], cache=None, last_only: bool = False):
+        """Tokens ``x (N, t, W)`` (time slots already added) after a ``cache`` of earlier positions.
+
+        ``mods`` holds each block's ``ada`` output for the tokens, ``cache`` each block's keys and
+        values (``None``: no earlier positions). Returns the normed outputs and the extended cache;
+        with ``last_only`` the output of the newest token only. Because attention is causal, the
+        result equals :meth:`forward` on the whole window at the new positions.
+        """
+        out = []
+        for i, blk in enumerate(self.blocks):
+            x, kv = blk.extend(x, mods[i], None if cache is None else cache[i],
+                               last_only and i == len(self.blocks) - 1)
+            out.append(kv)
+        return self.norm(x), out

@@ -4,8 +4,9 @@ Same ``forward`` and keys as TorchRL's ``CEMPlanner`` (it writes ``action``, the
 ``plan``, all of them), so the two are swappable. Instead of stepping a tensordict per candidate it
 rolls the predictor out on every candidate of every environment of a batch at once, by default with
 a bfloat16 copy of the model made once (no per-call weight casts; the plans' terminal costs match
-fp32's, see the planning benchmark), and the latents it reads are selected once per solve rather
-than copied per candidate.
+fp32's, see the planning benchmark), through
+:meth:`~torchrl_pcjepa.models.PointJEPA.rollout_candidates`, which computes what candidates share
+once.
 """
 
 from __future__ import annotations
@@ -62,27 +63,23 @@ class LatentCEM(MPCPlannerBase):
                                if self.cfg.precision == "bf16" else env.jepa)
         self.low, self.high = env.action_spec.space.low, env.action_spec.space.high
 
-    def reset(self) -> None:
-        """Forget the warm start (call between episodes)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the warm start (call between episodes); with ``seed``, restart the generator, so
+        that an episode's plans do not depend on the episodes planned before it."""
         self._warm = None
+        if seed is not None:
+            self.generator.manual_seed(seed)
 
     def terminal_cost(self, td: TensorDictBase, plans: torch.Tensor) -> torch.Tensor:
         """``Σ_D (ẑ_{t+H} − z_g)²`` of plans ``(B, S, H, A)`` from the states in ``td`` (batch B)."""
-        b, s, h, a = plans.shape
-        ctx = td["latent_history"].shape[-2]
-        n = _valid_len(td["history_len"], ctx)
+        n = _valid_len(td["history_len"], td["latent_history"].shape[-2])
         z = td["latent_history"][:, :n]
         past = td["action_history"][:, : n - 1]
-
-        def rep(x):  # the same state for every candidate
-            return x.unsqueeze(1).expand(b, s, *x.shape[1:]).reshape(b * s, *x.shape[1:])
-
         m = self._rollout_model
         dt = next(m.parameters()).dtype
         with torch.no_grad():
-            final = m.rollout(rep(z).to(dt), rep(past).to(dt), plans.reshape(b * s, h, a).to(dt))[:, -1]
-        goal = rep(td["goal_latent"])
-        return (final.float() - goal).square().sum(-1).reshape(b, s)
+            final = m.rollout_candidates(z.to(dt), past.to(dt), plans.to(dt))[:, :, -1]
+        return (final.float() - td["goal_latent"][:, None]).square().sum(-1)
 
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         c = self.cfg

@@ -123,10 +123,11 @@ class LatentMPC(TensorDictModuleBase):
         self.solve_times: list[float] = []
         self._plan, self._next = None, 0
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: drop the plan; ``seed`` reseeds a planner that owns its generator."""
         self._plan, self._next = None, 0
-        if hasattr(self.planner, "reset"):
-            self.planner.reset()
+        if isinstance(self.planner, LatentCEM):
+            self.planner.reset(seed)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if self._plan is None or self._next >= min(self.receding, self._plan.shape[-2]):
