@@ -160,3 +160,21 @@ def test_bf16_candidate_rollout_stays_close_to_fp32():
         ref = jepa.rollout_candidates(z, a, plans)
         low = jepa.to(torch.bfloat16).rollout_candidates(z.bfloat16(), a.bfloat16(), plans.bfloat16())
     assert ((low.float() - ref).norm(dim=-1) / ref.norm(dim=-1)).max() < 0.05
+
+
+@pytest.mark.parametrize("name", ["tworoom", "pusht", "reacher"])
+def test_cpu_preset_tokens_reach_the_moving_entity(name):
+    from torchrl_pcjepa.models.grouping import group
+
+    env = make_env(name, seed=0, ranges=True)
+    static, _ = env.sensor.static_scan()
+    cfg = preset("cpu", name).encoder
+    reached = []
+    for _ in range(40):
+        td = env.reset()
+        r, cloud = td["ranges"].numpy(), td["point_cloud"]
+        moving = torch.from_numpy((r >= 0) & ((static < 0) | (r < static - 1e-4)))
+        assert moving.any()
+        centres, _ = group(cloud, cfg.tokens, cfg.radius, cfg.group_size)
+        reached.append(bool((torch.cdist(cloud[moving], centres) <= cfg.radius).any()))
+    assert np.mean(reached) >= 0.7  # 64 balls reach the Two-Room agent in 40 % of these frames

@@ -20,20 +20,25 @@ PRESETS = ("paper", "cpu")
 
 @dataclass(frozen=True)
 class SceneGeometry:
-    """The fixed workspace map ``p ↦ (p − centre) / scale`` and the tokenizer's scale for a scene."""
+    """The fixed workspace map ``p ↦ (p − centre) / scale`` and the tokenizer's scale for a scene;
+    ``cpu_tokens`` is the CPU preset's (smaller) number of FPS centres."""
 
     tokens: int
     radius: float
     centre: tuple[float, float, float]
     scale: float
+    cpu_tokens: int
 
 
-# SPEC §3: FPS centres, ball radius (m), affine centre c (sensor frame, m) and scale s.
+# SPEC §3: FPS centres, ball radius (m), affine centre c (sensor frame, m) and scale s. The CPU
+# token counts are the fewest whose balls reach the moving entity in over 90 % of a dataset's
+# frames: Two-Room's agent is about 20 returns among 8,000, and 64 balls reach it in only half of
+# the frames (128: 93 %), while 64 suffice for Push-T and Reacher (100 %).
 SCENE_GEOMETRY = {
-    "cube": SceneGeometry(512, 0.03, (1.27, 0.0, 0.25), 0.75),
-    "tworoom": SceneGeometry(256, 0.15, (4.29, 0.0, 0.29), 1.77),
-    "pusht": SceneGeometry(256, 0.18, (4.88, 0.0, 0.33), 2.01),
-    "reacher": SceneGeometry(256, 0.04, (0.98, 0.0, 0.17), 0.48),
+    "cube": SceneGeometry(512, 0.03, (1.27, 0.0, 0.25), 0.75, cpu_tokens=128),
+    "tworoom": SceneGeometry(256, 0.15, (4.29, 0.0, 0.29), 1.77, cpu_tokens=128),
+    "pusht": SceneGeometry(256, 0.18, (4.88, 0.0, 0.33), 2.01, cpu_tokens=64),
+    "reacher": SceneGeometry(256, 0.04, (0.98, 0.0, 0.17), 0.48, cpu_tokens=64),
 }
 
 
@@ -167,15 +172,16 @@ def preset(name: str, scene: str, model: str = "point-lewm", action_size: int = 
 def cpu_preset(cfg: WorldModelConfig) -> WorldModelConfig:
     """Shrink a paper configuration for two CPU cores.
 
-    Sizes and why: a quarter of the tokens (64, 128 on Cube), since grouping and attention cost grow
-    with them and 64 metric balls still cover the moving entities; 16 points per ball; a 96-wide,
+    Sizes and why: a quarter or half of the tokens (``SceneGeometry.cpu_tokens``: 64, 128 on Cube
+    and Two-Room), since grouping and attention cost grow with them, and that many metric balls
+    still reach the moving entities (tested); 16 points per ball; a 96-wide,
     4-deep, 3-head trunk (0.51 M parameters against 5.5 M); a 3-block predictor of 4 heads × 32 with
     a 384 MLP (0.54 M against 10.8 M) at the encoder's latent width; projector hidden 512 (1.27 M
     parameters in all); learning rate 3e-4 and batch 32 windows, since a small model trained for
     about an hour needs larger steps than the paper's 10 epochs at 5e-5.
     """
     e, p, o, t = cfg.encoder, cfg.predictor, cfg.objective, cfg.train
-    cfg.encoder = dataclasses.replace(e, tokens=e.tokens // 4, group_size=16, tokenizer_hidden=(64, 128),
+    cfg.encoder = dataclasses.replace(e, tokens=SCENE_GEOMETRY[cfg.scene].cpu_tokens, group_size=16, tokenizer_hidden=(64, 128),
                                       width=96, depth=4, heads=3, mlp=384, latent=96)
     cfg.predictor = dataclasses.replace(p, width=96, depth=3, heads=4, head_dim=32, mlp=384,
                                         action_hidden=192, projector_hidden=512)
