@@ -122,9 +122,10 @@ class PointJEPA(nn.Module):
         for h in range(horizon):
             end = n + h  # frames 0 … end − 1 exist: n of history, then h predicted
             first = max(0, end - ctx)
-            todo = range(first, end) if first != start else range(end - 1, end)
-            if first != start:  # the window slid (or this is the first step): its cache is stale
-                cache, start = None, first
+            if first != start:  # the window slid (or this is the first step): recompute it whole
+                cache, start, todo = None, first, range(first, end)
+            else:  # it grew: only the newest frame is new
+                todo = range(end - 1, end)
             shared = [j for j in todo if j < n - 1]  # history frames with executed actions
             if shared:
                 lo, hi = shared[0], shared[-1] + 1
