@@ -128,6 +128,27 @@ class Cube(Scene):
         self.set_state(start)
         return start, goal
 
+    def new_target(self, rng) -> np.ndarray:
+        """Draw a new goal as ogbench's data generator does between tasks; return the new ``goal_state``.
+
+        ogbench's ``set_new_target`` draws the cube's target uniformly in its target region with a
+        random yaw, from ``rng`` only. The goal is the current state with the cube at that pose, at
+        rest, and the marker moves there; the physics state is untouched.
+        """
+        env = self._env
+        saved = env._np_random
+        env._np_random = rng
+        try:
+            env.set_new_target(return_info=False)
+        finally:
+            env._np_random = saved
+        goal = self.get_state()
+        goal[CUBE_POS] = env.data.mocap_pos[self._marker]
+        goal[CUBE_QUAT] = env.data.mocap_quat[self._marker]
+        goal[NQ:] = 0.0
+        self.goal_state = goal
+        return goal.copy()
+
     def set_state(self, state) -> None:
         s = self.check_state(state)
         env, m, d = self._env, self._env.model, self._env.data

@@ -449,39 +449,41 @@ def _global_numpy_seeded(rng: np.random.Generator):
 
 
 class CubeOracle(DataPolicy):
-    """ogbench's scripted pick-and-place oracle toward the goal's cube position.
+    """ogbench's scripted pick-and-place oracle, run as ogbench's own "play" dataset generator runs it.
 
     ``oracle="plan"`` (default) is ``CubePlanOracle(noise=0.1, noise_smoothing=0.5)``, the non-Markovian
     oracle with temporally correlated plan noise that ogbench's (and the image benchmark's) "play" cube
     datasets were collected with; ``oracle="markov"`` is ``CubeMarkovOracle(min_norm=0.4)`` with ogbench's
     "noisy" dataset noise, a per-episode level ``xi ~ U(0, noise)`` and Gaussian action noise of std
     ``(xi, xi, xi, 3 xi, 10 xi)``. The oracles draw from numpy's global RNG (in ``reset`` only); that RNG is
-    seeded from ``rng`` around the call and restored afterwards. The target is ogbench's target marker,
-    which ``Cube.reset_to`` places at the goal's cube pose.
+    seeded from ``rng`` around the call and restored afterwards.
 
-    The plan oracle reads a clock (``info['time']``); it gets the number of control steps since ``reset``
-    instead of the simulator's absolute time, so episodes do not depend on what ran before. A plan takes
-    about 90 of the 200 steps; when it is over and the cube is not at the target (``replan=True``), the
-    oracle plans again from the current state, as ogbench's generator starts a new task when an oracle is
-    done (ogbench draws a new target; here the episode's goal is fixed).
+    A plan takes about 90 of the 200 steps. Whenever one is over (``oracle.done``), ogbench's generator
+    draws a new target (``set_new_target``) and starts the next task, for the whole episode: so does this
+    policy (``retarget=True``, :meth:`envs.cube.Cube.new_target`, which moves ``scene.goal_state``), which
+    keeps the cube moving in most 25-step stretches. With ``retarget=False`` the oracle plans again toward
+    the episode's fixed goal while it is not reached, then rests (a single task per episode).
+
+    The plan oracle reads a clock (``info['time']``); it gets the number of control steps since its last
+    ``reset`` instead of the simulator's absolute time, so episodes do not depend on what ran before.
     """
 
     name = "cube"
 
     def __init__(self, oracle: str = "plan", noise: float = 0.1, noise_smoothing: float = 0.5,
-                 min_norm: float = 0.4, replan: bool = True):
+                 min_norm: float = 0.4, retarget: bool = True):
         if oracle not in ("plan", "markov"):
             raise ValueError(f"cube: oracle must be 'plan' or 'markov', got {oracle!r}")
         self.kind = oracle
         self.noise = float(noise)
         self.noise_smoothing = float(noise_smoothing)
         self.min_norm = float(min_norm)
-        self.replan = bool(replan)
+        self.retarget = bool(retarget)
         self._oracle = None
         self._env = None
         self._t0 = 0.0
         self._xi = 0.0
-        self.replans = 0
+        self.tasks = 0
 
     def _make(self, env):
         if self._oracle is None or self._env is not env:
@@ -510,6 +512,7 @@ class CubeOracle(DataPolicy):
         info = self._info(scene)
         with _global_numpy_seeded(rng):
             oracle.reset(None, info)
+        self.tasks += 1
 
     def reset(self, scene, rng) -> None:
         import mujoco
@@ -517,7 +520,7 @@ class CubeOracle(DataPolicy):
         # just written by ``reset_to`` would otherwise show the forces of whatever ran before it. This
         # writes derived quantities only, never the state.
         mujoco.mj_rnePostConstraint(scene.env.model, scene.env.data)
-        self.replans = 0
+        self.tasks = 0
         self._restart(scene, rng)
         if self.kind == "markov":
             self._xi = float(rng.uniform(0.0, self.noise))
@@ -526,10 +529,12 @@ class CubeOracle(DataPolicy):
         oracle = self._oracle
         if oracle is None:
             raise RuntimeError("cube: call reset(scene, rng) before act")
-        if (self.replan and oracle.done and scene.goal_state is not None
-                and not scene.success(scene.get_state(), scene.goal_state)):
-            self.replans += 1
-            self._restart(scene, rng)
+        if oracle.done:
+            if self.retarget:
+                scene.new_target(rng)
+                self._restart(scene, rng)
+            elif scene.goal_state is not None and not scene.success(scene.get_state(), scene.goal_state):
+                self._restart(scene, rng)
         action = np.asarray(oracle.select_action(None, self._info(scene)), dtype=np.float64)
         if self.kind == "markov":
             xi = self._xi

@@ -100,12 +100,13 @@ class Reacher3D(Scene):
 
     def step(self, action) -> bool:
         self._data.ctrl[:] = np.clip(self.check_action(action), -1.0, 1.0)
-        reached = False
+        # The benchmark leaves its action repeat as soon as a substep reaches the goal, so the terminal
+        # state is the one of that substep, not of the full repeat.
         for _ in range(N_SUBSTEPS):
             mujoco.mj_step(self._model, self._data)
             if self.goal_state is not None and self.success(self.get_state(), self.goal_state):
-                reached = True
-        return reached
+                return True
+        return False
 
     def success(self, state, goal_state) -> bool:
         s = self.check_state(state)

@@ -6,8 +6,11 @@ Measured with these seeds (the thresholds below leave a margin under them):
   45 % also reach the goal). Noise-free, the expert reaches every goal.
 - Push-T expert (noise 0.1), 20 episodes of 200 steps: median block displacement 156 px, median |rotation|
   1.76 rad, 100 % / 95 % of episodes over 30 px / 0.2 rad, 80 % reach the goal (the benchmark's joint rule).
-- Cube plan oracle (replanning), 20 episodes of 200 steps: 20/20 put the cube on the target (60 episodes:
-  100 %; without replanning 95 %; the Markov oracle with "noisy" noise 97 %).
+- Cube plan oracle, one fixed task (``retarget=False``, replanning), 20 episodes of 200 steps: 20/20 put the
+  cube on the target (60 episodes: 100 %; without replanning 95 %; the Markov oracle with "noisy" noise 97 %).
+- Cube plan oracle as ogbench's play generator (a new target whenever a plan is over), 20 episodes: 3.0
+  tasks per episode; 38.7 % of the protocol's 25-step pairs have the cube within 4 cm of where it started
+  (one task per episode: 68.6 %).
 """
 
 import doctest
@@ -189,7 +192,7 @@ def test_reacher_actions_uniform(scenes):
 
 # -- Cube --------------------------------------------------------------------------------------------
 def test_cube_oracle_reaches_target(scenes):
-    scene, policy = get_scene(scenes, "cube"), make_policy("cube")
+    scene, policy = get_scene(scenes, "cube"), make_policy("cube", retarget=False)
     rng = np.random.default_rng(0)
     reached, final = [], []
     for _ in range(20):
@@ -197,6 +200,21 @@ def test_cube_oracle_reaches_target(scenes):
         reached.append(ok)
         final.append(scene.success(states[-1], goal))
     assert np.mean(reached) >= 0.8 and np.mean(final) >= 0.8  # measured 20/20 and 20/20
+
+
+def test_cube_play_oracle_moves_the_cube_between_tasks(scenes):
+    """ogbench's generator gives a new target after every plan, so the cube keeps moving all episode."""
+    scene, policy = get_scene(scenes, "cube"), make_policy("cube")
+    rng = np.random.default_rng(0)
+    solved, goals = [], []
+    for _ in range(10):
+        start, goal, states, _, _ = rollout(scene, policy, rng, 200)
+        cube = states[:, 14:17]
+        solved.append(np.mean(np.linalg.norm(cube[25:] - cube[:-25], axis=1) <= 0.04))
+        goals.append(policy.tasks)
+        assert not np.array_equal(scene.goal_state, goal)  # the scene's goal follows the current task
+    assert np.mean(goals) >= 2.5
+    assert 0.25 <= np.mean(solved) <= 0.55  # measured 0.387 over 20 episodes; one task per episode: 0.686
 
 
 def test_cube_oracle_leaves_global_numpy_rng_alone(scenes):

@@ -165,7 +165,9 @@ def test_success_after_first_substep_counts(scene):
     goal = np.concatenate([d.qpos, np.zeros(2)])
     scene.reset_to(start, goal)
     assert scene.step(np.zeros(2)) is True
-    assert not scene.success(scene.get_state(), goal)  # the second substep left the goal again
+    # the benchmark stops its action repeat there: the state is the first substep's, still at the goal
+    np.testing.assert_array_equal(scene.get_state(), np.concatenate([d.qpos, d.qvel]))
+    assert scene.success(scene.get_state(), goal)
 
 
 def test_success_rule(scene):
