@@ -227,18 +227,27 @@ class PushT(Scene):
 
     def set_state(self, state) -> None:
         s = self.check_state(state).copy()
-        s[4] = float(s[4]) % TWO_PI
+        raw_angle = float(s[4])
+        s[4] = raw_angle % TWO_PI
         if s[4] >= TWO_PI:  # a tiny negative angle rounds up to 2π
             s[4] = 0.0
         self._build_space()
         self._agent.velocity = (float(s[5]), float(s[6]))
         self._agent.position = (float(s[0]), float(s[1]))
-        # Angle first: setting the angle turns the body about its centre of gravity.
-        self._block.angle = float(s[4])
+        # Angle first: setting the angle turns the body about its centre of gravity. The angle is
+        # written as given, not reduced: cos and sin of θ and of θ mod 2π differ in the last bit,
+        # which a contact amplifies, so only the raw angle of a recording restores it exactly.
+        self._block.angle = raw_angle
         self._block.position = (float(s[2]), float(s[3]))
         self._block.velocity = (0.0, 0.0)
         self._block.angular_velocity = 0.0
-        # pymunk keeps the centre of gravity, so reading the origin back can differ in the last bit.
+        # As the benchmark's _set_state: one step after writing indexes the shapes at their new
+        # poses and records the resting contacts, which fixes the order in which contact pairs reach
+        # the solver on the next steps; without it a replay leaves the recording once the T touches
+        # a wall.
+        self._space.step(DT)
+        # The state reads back as written: the step has moved the agent by velocity·dt, and pymunk
+        # keeps the centre of gravity, so reading the origin back can differ in the last bit.
         self._exact = s
 
     def get_state(self) -> np.ndarray:
@@ -250,9 +259,14 @@ class PushT(Scene):
 
     def step(self, action) -> bool:
         a = self.check_action(action)
+        if np.asarray(action).dtype == np.float32:
+            a = a.astype(np.float32)
+        # Python floats meet numpy scalars of the action's dtype here exactly as in the benchmark's
+        # Vec2d arithmetic, so a float32 action gets its float32 rounding (numpy >= 2 keeps the PD
+        # target, acceleration and velocity increment in float32) and a float64 one none.
+        scaled = a * ACTION_SCALE
         pos = self._agent.position
-        target = np.array([pos.x, pos.y], dtype=np.float64) + ACTION_SCALE * a
-        tx, ty = float(target[0]), float(target[1])
+        tx, ty = pos.x + scaled[0], pos.y + scaled[1]
         self._exact = None
         for _ in range(N_SUBSTEPS):
             p, v = self._agent.position, self._agent.velocity

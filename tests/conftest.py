@@ -31,7 +31,7 @@ def tiny_config(scene="tworoom", model="point-lewm", action_size=2):
     return cfg
 
 
-def condition(jepa, seed=0, scale=0.1):
+def condition(jepa, seed=0, scale=0.5):
     """Random AdaLN conditioning: an untrained predictor is the identity on its input (zero-init
     gates), so actions would not change its predictions and every plan would cost the same."""
     g = torch.Generator().manual_seed(seed)

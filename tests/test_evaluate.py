@@ -22,27 +22,27 @@ def test_start_goal_lists_are_fixed_per_seed_and_25_steps_apart(ds):
 
 
 def test_random_baseline_writes_results(ds, tmp_path):
-    s = evaluate(ds.folder, EvalConfig(seeds=2, episodes=4, policy="random"), out=tmp_path / "e",
+    s = evaluate(ds.folder, EvalConfig(seeds=tuple(range(2)), episodes=4, policy="random"), out=tmp_path / "e",
                  progress=False)
     assert len(s["per_seed"]) == 2 and s["episodes"] == 8 and 0 <= s["mean"] <= 100
     assert json.loads((tmp_path / "e" / "results.json").read_text())["per_seed"] == s["per_seed"]
     assert (tmp_path / "e" / "results.csv").read_text().startswith("seed,success_percent")
     assert (tmp_path / "e" / "success.png").read_bytes()[:4] == b"\x89PNG"
-    again = evaluate(ds.folder, EvalConfig(seeds=2, episodes=4, policy="random"), progress=False)
+    again = evaluate(ds.folder, EvalConfig(seeds=tuple(range(2)), episodes=4, policy="random"), progress=False)
     assert again["per_seed"] == s["per_seed"]
 
 
 def test_mpc_protocol_runs_with_a_checkpoint(ds, tmp_path):
     card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("reacher")).eval(),
                             ds.meta.action_mean, ds.meta.action_std)
-    s = evaluate(ds.folder, EvalConfig(seeds=1, episodes=1), ckpt=card, progress=False)
+    s = evaluate(ds.folder, EvalConfig(seeds=tuple(range(1)), episodes=1), ckpt=card, progress=False)
     assert s["episodes"] == 1 and s["solve_seconds_mean"] > 0
 
 
 def test_bad_protocols_are_named(ds, tmp_path):
     card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("tworoom")).eval(), [0, 0], [1, 1])
     with pytest.raises(ValueError, match="trained on scene 'tworoom', the dataset is 'reacher'"):
-        evaluate(ds.folder, EvalConfig(seeds=1, episodes=1), ckpt=card, progress=False)
+        evaluate(ds.folder, EvalConfig(seeds=tuple(range(1)), episodes=1), ckpt=card, progress=False)
     with pytest.raises(ValueError, match="whole number of 5-step blocks"):
         evaluate(ds.folder, EvalConfig(budget=48, policy="random"), progress=False)
     with pytest.raises(ValueError, match="longer than the budget"):
@@ -54,7 +54,7 @@ def test_bad_protocols_are_named(ds, tmp_path):
 def test_a_killed_evaluation_resumes_from_its_journal(ds, tmp_path, monkeypatch):
     import torchrl_pcjepa.evaluate as ev
 
-    cfg = EvalConfig(seeds=2, episodes=3, policy="random")
+    cfg = EvalConfig(seeds=tuple(range(2)), episodes=3, policy="random")
     full = evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)
     header, *episodes = (tmp_path / "a" / "episodes.jsonl").read_text().splitlines(keepends=True)
     assert len(episodes) == 6
@@ -77,5 +77,5 @@ def test_a_killed_evaluation_resumes_from_its_journal(ds, tmp_path, monkeypatch)
     lines = (tmp_path / "b" / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 7 and all(json.loads(x) for x in lines)  # the partial line is gone
     with pytest.raises(ValueError, match="another run .*config"):
-        evaluate(ds.folder, EvalConfig(seeds=3, episodes=3, policy="random"), out=tmp_path / "b",
+        evaluate(ds.folder, EvalConfig(seeds=tuple(range(3)), episodes=3, policy="random"), out=tmp_path / "b",
                  progress=False)

@@ -28,12 +28,24 @@ def _state(env, n=1):
 
 @pytest.mark.parametrize("kind", ["ours", "torchrl-cem", "mppi"])
 def test_every_planner_plans_in_bounds_without_nan(latent_env, kind):
-    planner = make_planner(kind, latent_env, SMALL, seed=0)
+    planner = make_planner(kind, latent_env, CEMConfig(samples=32, iterations=3, top_k=6, precision="fp32",
+                                                      clip=True), seed=0)
     out = planner(_state(latent_env).clone())
     a = out["action"]
     lo, hi = block_bounds(torch.tensor([0.1, -0.2]), torch.tensor([0.5, 0.8]))
     assert a.shape == (10,) and torch.isfinite(a).all()
     assert (a >= lo - 1e-6).all() and (a <= hi + 1e-6).all()
+
+
+def test_our_cem_leaves_candidates_unclipped_by_default(latent_env):
+    """The paper's CEM never clips; the raw actions sent to the env are clamped by LatentMPC."""
+    lo, hi = block_bounds(torch.tensor([0.1, -0.2]), torch.tensor([0.5, 0.8]))
+    cfg = CEMConfig(samples=32, iterations=1, top_k=6, precision="fp32", init_std=10.0)
+    plan = make_planner("ours", latent_env, cfg, seed=0)(_state(latent_env).clone())["plan"]
+    assert ((plan < lo) | (plan > hi)).any()
+    raw = LatentMPC(make_planner("ours", latent_env, cfg), torch.tensor([0.1, -0.2]),
+                    torch.tensor([0.5, 0.8]))(_state(latent_env).clone())["action"]
+    assert raw.abs().max() <= 1.0
 
 
 def test_stock_planners_run_on_the_latent_env_at_a_batch(latent_env):

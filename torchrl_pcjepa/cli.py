@@ -77,23 +77,24 @@ def _cmd_train(args) -> None:
 
     meta = open_dataset(args.data).meta
     cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
-    for name in ("epochs", "batch_size", "lr", "steps_per_epoch", "seed"):
+    for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision"):
         if getattr(args, name) is not None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
-                max_steps=args.max_steps)
+                max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
+                monitor_episodes=args.monitor_episodes)
     print(json.dumps(row, indent=1))
 
 
 def _cmd_eval(args) -> None:
-    from torchrl_pcjepa.evaluate import EvalConfig, evaluate
+    from torchrl_pcjepa.evaluate import EvalConfig, evaluate, parse_seeds
 
-    cfg = EvalConfig(seeds=args.seeds, episodes=args.episodes, planner=args.planner, policy=args.policy,
-                     budget=args.budget)
+    cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner,
+                     policy=args.policy, budget=args.budget)
     s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers)
     solve = f", mean solve {s['solve_seconds_mean']:.2f} s" if s["solve_seconds_mean"] else ""
     print(f"{s['scene']} {args.policy if args.policy == 'random' else args.planner}: success "
-          f"{s['mean']:.1f} ± {s['sd']:.1f} % over {args.seeds} seeds × {args.episodes} episodes{solve}; "
+          f"{s['mean']:.1f} ± {s['sd']:.1f} % over {len(cfg.seeds)} seeds × {args.episodes} episodes{solve}; "
           f"results in {args.out}")
 
 
@@ -146,7 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--device", default=None)
+    t.add_argument("--init-from", dest="init_from", default=None,
+                   help="model.json to start from (fresh optimiser and schedule)")
     t.add_argument("--epochs", type=int)
+    t.add_argument("--schedule-epochs", dest="schedule_epochs", type=int,
+                   help="length of the cosine schedule in epochs (default: --epochs)")
+    t.add_argument("--precision", choices=["bf16", "fp32"])
+    t.add_argument("--monitor-pairs", dest="monitor_pairs", type=int, default=16,
+                   help="validation pairs for the per-epoch planning signals (0: none)")
+    t.add_argument("--monitor-episodes", dest="monitor_episodes", type=int, default=8,
+                   help="of them, protocol episodes run in the simulator each epoch to pick best.json")
     t.add_argument("--batch-size", dest="batch_size", type=int)
     t.add_argument("--lr", type=float)
     t.add_argument("--steps-per-epoch", dest="steps_per_epoch", type=int)
@@ -159,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--ckpt", help="model.json of a trained world model (not needed for --policy random)")
     e.add_argument("--policy", choices=["mpc", "random"], default="mpc")
     e.add_argument("--planner", choices=["ours", "torchrl-cem", "mppi"], default="ours")
-    e.add_argument("--seeds", type=int, default=10)
+    e.add_argument("--seeds", default="10", help="a count N (the first N of the paper's seeds 1, 25, 35, "
+                   "36, 40, 42, 65, 80, 83, 99) or an explicit comma-separated list")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--budget", type=int, default=50, help="env steps per episode")
     e.add_argument("--workers", type=int, default=1)

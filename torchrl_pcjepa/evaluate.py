@@ -27,14 +27,31 @@ from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import open_dataset
 
-__all__ = ["EvalConfig", "start_goal_pairs", "evaluate", "run_episode"]
+__all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
+           "mpc_policy", "play_episode"]
+
+PAPER_SEEDS = (1, 25, 35, 36, 40, 42, 65, 80, 83, 99)
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``"10"`` → the first 10 of the paper's seeds; ``"0,1,2"`` → exactly those seeds."""
+    if "," not in text:
+        n = int(text)
+        if not 1 <= n <= len(PAPER_SEEDS):
+            raise ValueError(f"--seeds {n}: a count takes the first N of the paper's {len(PAPER_SEEDS)} "
+                             f"seeds {list(PAPER_SEEDS)}; give an explicit list (e.g. 0,1,2) for others")
+        return PAPER_SEEDS[:n]
+    seeds = tuple(int(x) for x in text.split(",") if x.strip())
+    if len(set(seeds)) != len(seeds) or any(x < 0 for x in seeds):
+        raise ValueError(f"--seeds {text}: seeds must be distinct non-negative integers")
+    return seeds
 
 
 @dataclass
 class EvalConfig:
-    """SPEC §8 defaults."""
+    """SPEC §8 defaults: the paper's ten seeds, 50 episodes each."""
 
-    seeds: int = 10
+    seeds: tuple[int, ...] = PAPER_SEEDS
     episodes: int = 50
     goal_offset: int = 25
     budget: int = 50
@@ -56,6 +73,16 @@ def start_goal_pairs(ds, seed: int, episodes: int, offset: int = 25) -> np.ndarr
 _WORKER: dict = {}
 
 
+def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig):
+    """The real env wrapped for latent MPC and the policy that plans on it, for an in-memory model."""
+    from torchrl_pcjepa.planning.latent_env import LatentEnv
+    from torchrl_pcjepa.planning.mpc import LatentMPC, make_planner, mpc_env
+
+    latent = LatentEnv(model, action_mean, action_std)
+    policy = LatentMPC(make_planner(cfg.planner, latent), action_mean, action_std, cfg.receding)
+    return mpc_env(env, model), policy
+
+
 def _setup(ckpt, scene: str, cfg: EvalConfig):
     key = (ckpt, scene, cfg.planner, cfg.policy)
     if key not in _WORKER:
@@ -66,21 +93,15 @@ def _setup(ckpt, scene: str, cfg: EvalConfig):
             _WORKER[key] = (env, None)
         else:
             from torchrl_pcjepa.models import load_world_model
-            from torchrl_pcjepa.planning.latent_env import LatentEnv
-            from torchrl_pcjepa.planning.mpc import LatentMPC, make_planner, mpc_env
 
             wm = load_world_model(ckpt, env=env)
-            latent = LatentEnv(wm.model, wm.action_mean, wm.action_std)
-            policy = LatentMPC(make_planner(cfg.planner, latent), wm.action_mean, wm.action_std,
-                               cfg.receding)
-            _WORKER[key] = (mpc_env(env, wm.model), policy)
+            _WORKER[key] = mpc_policy(env, wm.model, wm.action_mean, wm.action_std, cfg)
     return _WORKER[key]
 
 
-def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,
-                seed: int) -> tuple[bool, list[float]]:
-    """One evaluation episode: ``(success, CEM solve times in seconds)``."""
-    env, policy = _setup(ckpt, scene, cfg)
+def play_episode(env, policy, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,
+                 seed: int) -> tuple[bool, list[float]]:
+    """One protocol episode on ``env`` with ``policy`` (None: uniform random actions)."""
     td = TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)}, [])
     torch.manual_seed(seed)
     if policy is None:
@@ -100,6 +121,13 @@ def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.n
         if td["terminated"].any().item():
             return True, policy.solve_times
     return False, policy.solve_times
+
+
+def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,
+                seed: int) -> tuple[bool, list[float]]:
+    """One evaluation episode of a checkpoint (or Random): ``(success, CEM solve times in seconds)``."""
+    env, policy = _setup(ckpt, scene, cfg)
+    return play_episode(env, policy, cfg, start, goal, seed)
 
 
 def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progress: bool = True) -> dict:
@@ -123,12 +151,12 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     if cfg.episodes > 1000:
         raise ValueError(f"{cfg.episodes} episodes per seed: at most 1000 (episode seeds are 1000·seed + index)")
     tasks = []
-    for seed in range(cfg.seeds):
+    for seed in cfg.seeds:
         for e, (s, g) in enumerate(start_goal_pairs(ds, seed, cfg.episodes, cfg.goal_offset)):
             tasks.append((seed, ds.frames["state"][s].numpy(), ds.frames["state"][g].numpy(), 1000 * seed + e))
-    journal = None if out is None else _Journal(Path(out), {
+    journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
         "scene": ds.scene, "data": str(Path(data).resolve()),
-        "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg)})
+        "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg)})))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo),
@@ -151,10 +179,11 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     if pool is not None:
         pool.shutdown()
     bar.close()
-    results = {seed: [done[t[3]][0] for t in tasks if t[0] == seed] for seed in range(cfg.seeds)}
+    results = {seed: [done[t[3]][0] for t in tasks if t[0] == seed] for seed in cfg.seeds}
     times = [x for t in tasks for x in done[t[3]][1]]
-    rates = [100 * float(np.mean(results[s])) for s in range(cfg.seeds)]
-    summary = {"scene": ds.scene, "checkpoint": ckpt, "config": asdict(cfg), "per_seed": rates,
+    rates = [100 * float(np.mean(results[s])) for s in cfg.seeds]
+    summary = {"scene": ds.scene, "checkpoint": ckpt, "config": asdict(cfg), "seeds": list(cfg.seeds),
+               "per_seed": rates,
                "mean": float(np.mean(rates)), "sd": float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
                "episodes": len(tasks), "solve_seconds_mean": float(np.mean(times)) if times else None}
     if out is not None:
@@ -208,9 +237,10 @@ def _write(out: Path, summary: dict) -> None:
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["seed", "success_percent"])
-        w.writerows(enumerate(summary["per_seed"]))
+        w.writerows(zip(summary["seeds"], summary["per_seed"]))
     fig, ax = plt.subplots(figsize=(6, 3))
     ax.bar(range(len(summary["per_seed"])), summary["per_seed"], color="steelblue")
+    ax.set_xticks(range(len(summary["seeds"])), [str(x) for x in summary["seeds"]])
     ax.axhline(summary["mean"], color="k", ls="--", label=f"mean {summary['mean']:.1f} ± {summary['sd']:.1f}")
     ax.set_xlabel("seed")
     ax.set_ylabel("success %")

@@ -1,12 +1,16 @@
 """Offline training of Point-LeWM and Point-Delta-JEPA on a dataset folder (SPEC §5).
 
-AdamW with 1 % linear warmup then cosine decay, gradient clipping, bf16 autocast on CUDA, tqdm
-progress, a held-out validation loss on episode-disjoint windows and a collapse monitor every epoch
-(per-dimension latent std, the SIGReg statistic, effective rank), all appended to ``log.jsonl``.
-Checkpoints are written atomically: ``model.safetensors`` + ``model.json`` (what a user loads) and
-``trainer.pt`` (optimiser, schedule, sampler and RNG state), so ``resume=True`` continues a killed run
-from its last checkpoint exactly. Several processes under ``torchrun`` train data-parallel (DDP,
-NCCL on GPUs, gloo on CPUs); rank 0 writes.
+AdamW with 1 % linear warmup then cosine decay over ``schedule_epochs`` (the run may stop earlier,
+at ``epochs``), gradient clipping, bf16 autocast (``TrainConfig.precision``), tqdm progress. Every
+epoch appends to ``log.jsonl`` a held-out validation loss on episode-disjoint windows, a collapse
+monitor (per-dimension latent std, the SIGReg statistic, effective rank) and the planning signals of
+:class:`~torchrl_pcjepa.monitor.PlanningMonitor` on validation pairs; the checkpoint that plans best
+is kept as ``best`` beside the last one, ``model``. Checkpoints are written atomically:
+``model.safetensors`` + ``model.json`` (what a user loads) and ``trainer.pt`` (optimiser, schedule,
+sampler and RNG state, tensors and plain values only, read with ``weights_only=True`` so a run folder
+cannot execute code), so ``resume=True`` continues a killed run from its last checkpoint exactly;
+``init_from`` starts from a saved model's weights with a fresh optimiser and schedule. Several
+processes under ``torchrun`` train data-parallel (DDP, NCCL on GPUs, gloo on CPUs); rank 0 writes.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import copy
 import json
 import math
 import os
+import pickle
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -25,10 +30,12 @@ from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.data.windows import TrainingWindows
-from torchrl_pcjepa.models.checkpoint import save_world_model
+from torchrl_pcjepa.data.windows import split_episodes
+from torchrl_pcjepa.models.checkpoint import load_world_model, save_world_model
 from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
 from torchrl_pcjepa.models.objectives import sigreg
+from torchrl_pcjepa.monitor import PlanningMonitor
 
 __all__ = ["train", "calibrated", "collapse_monitor", "warmup_cosine"]
 
@@ -92,15 +99,36 @@ def _distributed() -> tuple[int, int]:
 
 
 def _state(path: Path):
-    return torch.load(path, weights_only=False) if path.exists() else None
+    """The trainer state in ``path``, read without running any code it may carry."""
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as err:
+        raise ValueError(f"{path} is not a trainer state this version wrote (refused to load: "
+                         f"{str(err).splitlines()[0]})") from None
+
+
+def _model_parts(cfg: dict) -> dict:
+    return {k: v for k, v in cfg.items() if k not in ("train", "preset")}
+
+
+def _score(row: dict) -> tuple:
+    """Checkpoints rank by simulated planning success, then by open-loop error (lower is better)."""
+    return (row.get("success", 0.0), -row.get("open_loop_error", math.inf))
 
 
 def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | None = None,
           max_steps: int | None = None, val_batches: int = 4, checkpoint_every: int = 200,
-          progress: bool = True) -> dict:
+          progress: bool = True, init_from=None, monitor_pairs: int = 16,
+          monitor_episodes: int = 8) -> dict:
     """Train ``cfg`` on the dataset folder ``data`` into the run folder ``out``; return the last log row.
 
     ``max_steps`` stops early (the schedule still spans the whole run), for tests and smoke runs.
+    ``init_from`` (a model card) starts from that model's weights, with a fresh optimiser and
+    schedule, for a run that continues a committed checkpoint whose trainer state is gone.
+    ``monitor_pairs`` validation pairs (0: no planning signals) and ``monitor_episodes`` simulated
+    protocol episodes per epoch choose the ``best`` checkpoint.
     """
     rank, world = _distributed()
     device = torch.device(device or (f"cuda:{rank % torch.cuda.device_count()}"
@@ -120,10 +148,19 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
     val = TrainingWindows(ds, t.window, "val", t.batch_size, t.val_fraction, t.seed)
     steps_per_epoch = t.steps_per_epoch or max(1, len(windows.sampler) // (t.batch_size * world))
     total = t.epochs * steps_per_epoch
+    schedule = (t.schedule_epochs or t.epochs) * steps_per_epoch
+    if schedule < total:
+        raise ValueError(f"schedule_epochs {t.schedule_epochs} is shorter than the {t.epochs} epochs run")
     model = PointJEPA(cfg).to(device)
+    if init_from is not None and not resume:
+        init = load_world_model(init_from)
+        if _model_parts(init.card["config"]) != _model_parts(cfg.to_dict()):
+            raise ValueError(f"--init-from {init_from}: that model's configuration differs from this run's "
+                             "(only the training settings may change)")
+        model.load_state_dict(init.model.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(total, t.warmup))
-    step = 0
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(schedule, t.warmup))
+    step, best = 0, None
     saved = _state(out / "trainer.pt") if resume else None
     if resume and saved is None:
         raise FileNotFoundError(f"--resume: {out} holds no trainer.pt to resume from")
@@ -140,8 +177,19 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         torch.set_rng_state(torch_rng)
         model.encoder.calls.fill_(saved["encoder_calls"])
         step = saved["step"]
+        best = tuple(saved["best"]) if saved.get("best") is not None else None
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext())
+    if t.precision not in ("bf16", "fp32"):
+        raise ValueError(f"precision must be 'bf16' or 'fp32', got {t.precision!r}")
+    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if t.precision == "bf16"
+                else nullcontext())
+    monitor = None
+    if monitor_pairs and rank == 0:
+        _, val_ids = split_episodes(len(ds.meta.episodes), t.val_fraction, t.seed)
+        monitor = PlanningMonitor(ds, val_ids, pairs=monitor_pairs, sim_episodes=monitor_episodes,
+                                  seed=t.seed)
+    stats = (torch.tensor(ds.meta.action_mean, dtype=torch.float32),
+             torch.tensor(ds.meta.action_std, dtype=torch.float32))
     log_path = out / "log.jsonl"
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -164,18 +212,29 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         bar.update(1)
         bar.set_postfix({k: f"{v.item():.4f}" for k, v in losses.items() if k != "latents"})
         end_of_epoch = step % steps_per_epoch == 0 or step == stop
+        calib = None
         if end_of_epoch:
+            calib = calibrated(model, windows)
             row = {"step": step, "epoch": step / steps_per_epoch, "lr": sched.get_last_lr()[0],
                    "grad_norm": float(grad), "seconds": time.time() - t0,
                    **{f"train_{k}": v.item() for k, v in losses.items() if k != "latents"},
-                   **_validate(calibrated(model, windows), val, val_batches, device, autocast)}
+                   **_validate(calib, val, val_batches, device, autocast)}
+            if monitor is not None:
+                rng = torch.get_rng_state()  # simulated episodes seed the global generator
+                row.update(monitor(copy.deepcopy(calib).cpu(), *stats))
+                torch.set_rng_state(rng)
+                if best is None or _score(row) > best:
+                    best = _score(row)
+                    save_world_model(out / "best", calib, *stats, step=step, dataset=str(ds.folder),
+                                     planning=_planning(row))
             if rank == 0:
                 with open(log_path, "a") as f:
                     f.write(json.dumps(row) + "\n")
         if end_of_epoch or step % checkpoint_every == 0:
             rngs = _gather((windows.sampler.generator.get_state(), torch.get_rng_state()), world)
             if rank == 0:
-                _checkpoint(out, model, opt, sched, rngs, ds, cfg, step, windows)
+                _checkpoint(out, model, calib or calibrated(model, windows), opt, sched, rngs, ds, cfg,
+                            step, best)
     bar.close()
     if world > 1:
         dist.barrier()
@@ -207,12 +266,17 @@ def _gather(obj, world: int) -> list:
     return out
 
 
-def _checkpoint(out, model, opt, sched, rngs, ds, cfg, step, windows) -> None:
-    save_world_model(out / "model", calibrated(model, windows), ds.meta.action_mean, ds.meta.action_std,
+def _planning(row: dict) -> dict:
+    keys = ("success", "open_loop_error", "data_cost", "plan_cost", "plan_below_data", "val_pred")
+    return {k: row[k] for k in keys if k in row}
+
+
+def _checkpoint(out, model, calib, opt, sched, rngs, ds, cfg, step, best) -> None:
+    save_world_model(out / "model", calib, ds.meta.action_mean, ds.meta.action_std,
                      step=step, dataset=str(ds.folder))
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "rngs": rngs, "encoder_calls": int(model.encoder.calls), "step": step,
-             "config": cfg.to_dict()}
+             "config": cfg.to_dict(), "best": None if best is None else list(best)}
     tmp = out / "trainer.pt.tmp"
     torch.save(state, tmp)
     os.replace(tmp, out / "trainer.pt")

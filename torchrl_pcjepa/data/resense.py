@@ -1,9 +1,11 @@
 """Re-sensing: write each recorded state onto its scene and cast the sensor, without stepping physics.
 
-Inputs are our own dataset folders and stable-worldmodel HDF5 files (``ep_len``, ``ep_offset``,
-``action`` and per scene ``pos_agent``/``pos_target`` for Two-Room, ``state`` for Push-T, ``qpos``/
-``qvel`` for Reacher and Cube). The output is a dataset folder row-aligned with the input that keeps
-every source column (HDF5 columns under ``source``) beside the new ranges and targets (paper §3.1).
+Inputs are our own dataset folders and stable-worldmodel HDF5 files as its ``World.collect`` writes
+them: ``ep_len``, ``ep_offset``, ``action``, ``terminated``, ``truncated`` and per scene the state
+columns of :data:`HDF5_LAYOUTS`. The output is a dataset folder row-aligned with the input that
+keeps every source column (HDF5 columns under ``source``) beside the new ranges and targets (paper
+§3.1); the file's goals and episode outcomes become the dataset's ``goal_state``, ``terminated``,
+``truncated`` and reached-goal flags.
 """
 
 from __future__ import annotations
@@ -19,28 +21,49 @@ from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import DatasetError, DatasetWriter, open_dataset, row_template
 
-__all__ = ["HDF5_STATE_COLUMNS", "read_hdf5", "resense", "replay_mismatch"]
+__all__ = ["HDF5_LAYOUTS", "read_hdf5", "resense", "replay_mismatch"]
 
-# Columns an HDF5 file must hold per scene, and how they make our state layout (SPEC §1).
-HDF5_STATE_COLUMNS = {
-    "tworoom": ("pos_agent",),
-    "pusht": ("state",),
-    "reacher": ("qpos", "qvel"),
-    "cube": ("qpos", "qvel"),
+# How each scene's stable-worldmodel 0.1.1 files hold its state, as (state columns, goal column or
+# None); a file is read by the first layout whose state columns it has. Two-Room has two: the
+# unregistered legacy env writes pos_agent/pos_target (beside a 6-value ``state`` of agent, target,
+# energy and speed, hence first), the registered swm/TwoRoom-v1 the agent and target px as
+# state/goal_state. Push-T writes the 7-d state and its goal; the MuJoCo scenes write qpos/qvel and
+# no goal state (Reacher's qpos_match target is set at reset and not recorded).
+HDF5_LAYOUTS = {
+    "tworoom": ((("pos_agent",), "pos_target"), (("state",), "goal_state")),
+    "pusht": ((("state",), "goal_state"),),
+    "reacher": ((("qpos", "qvel"), None),),
+    "cube": ((("qpos", "qvel"), None),),
 }
+_EPISODE_COLUMNS = ("ep_len", "ep_offset", "action")
 _WORKER: dict = {}
 
 
-def _hdf5_states(name: str, cols: dict) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(state (N, S), goal_state (N, S) or None)`` from an HDF5 file's columns."""
+def _layout(name: str, columns) -> tuple[tuple[str, ...], str | None]:
+    """The first layout of scene ``name`` whose state columns are all among ``columns``."""
+    return next(lay for lay in HDF5_LAYOUTS[name] if all(c in columns for c in lay[0]))
+
+
+def _hdf5_states(name: str, cols: dict, path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(state (N, S), goal_state (N, S) or None)`` from an HDF5 file's columns, as float64."""
+    keys, goal_key = _layout(name, cols)
+    state = np.concatenate([cols[k] for k in keys], 1).astype(np.float64)
+    goal = cols[goal_key].astype(np.float64) if goal_key in cols else None
     if name == "tworoom":
-        return cols["pos_agent"], cols.get("pos_target")
-    if name == "pusht":
-        s = cols["state"]
-        if s.shape[1] == 5:  # positions and angle only: the agent velocity does not change a scan
-            s = np.concatenate([s, np.zeros((len(s), 2))], 1)
-        return s, None
-    return np.concatenate([cols["qpos"], cols["qvel"]], 1), None
+        from envs.tworoom import ARENA
+
+        both = state if goal is None else np.concatenate([state, goal])
+        if (both < 0).any() or (both > ARENA).any():
+            # The legacy env is another scene (a 512 px pymunk arena, its door in the middle of the
+            # wall): placed in ours, its positions would land outside the walls or in the wrong room.
+            raise DatasetError(
+                f"{path}: Two-Room positions ({keys[0]!r}) span {both.min():.1f} to {both.max():.1f} px, "
+                f"outside the {ARENA:.0f} px arena of swm/TwoRoom-v1 that this scene reproduces; "
+                "files of the legacy 512 px env (pos_agent/pos_target) cannot be re-sensed on it")
+    if name == "pusht" and state.shape[1] == 5:
+        # positions and angle only: the agent velocity does not change a scan
+        state = np.concatenate([state, np.zeros((len(state), 2))], 1)
+    return state, goal
 
 
 def read_hdf5(path, name: str) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -53,11 +76,10 @@ def read_hdf5(path, name: str) -> tuple[dict, np.ndarray, np.ndarray]:
     except OSError as err:
         raise DatasetError(f"{path} is not a readable HDF5 file ({err})") from None
     with f:
-        needed = ("ep_len", "ep_offset", "action") + HDF5_STATE_COLUMNS[name]
-        missing = [c for c in needed if c not in f]
-        if missing:
-            raise DatasetError(f"{path} lacks the column(s) {missing} needed for scene {name!r}; "
-                               f"it has {sorted(f.keys())}")
+        missing = [[c for c in (*_EPISODE_COLUMNS, *keys) if c not in f] for keys, _ in HDF5_LAYOUTS[name]]
+        if all(missing):
+            raise DatasetError(f"{path} lacks the column(s) {' or '.join(map(str, missing))} needed for "
+                               f"scene {name!r}; it has {sorted(f.keys())}")
         lengths, offsets = np.asarray(f["ep_len"], np.int64), np.asarray(f["ep_offset"], np.int64)
         rows = len(f["action"])
         cols = {}
@@ -106,26 +128,31 @@ def _episodes_from_input(src, name: str):
     if not path.exists():
         raise DatasetError(f"{path} does not exist")
     cols, offsets, lengths = read_hdf5(path, name)
-    state, goal = _hdf5_states(name, cols)
+    state, goal = _hdf5_states(name, cols, path)
+    if goal is None:  # the file names no goal state: unknown, not the origin
+        goal = np.full_like(state, np.nan)
+    # The env's own flags per row: terminated is the task's success, truncated the step cap.
+    flag = {k: cols[k].astype(bool) if k in cols else np.zeros(len(state), bool)
+            for k in ("terminated", "truncated")}
     source = TensorDict({k.replace("/", "."): torch.from_numpy(v) for k, v in cols.items()},
                         [len(state)])
     episodes = []
     for e, (o, n) in enumerate(zip(offsets.tolist(), lengths.tolist())):
-        st = torch.from_numpy(state[o:o + n].astype(np.float64))
-        flags = torch.zeros(n, dtype=torch.bool)
+        terminated, truncated = flag["terminated"][o:o + n], flag["truncated"][o:o + n].copy()
+        # An episode the env did not end by success was cut where its recording stops.
+        truncated[-1] |= not terminated[-1]
+        edge = torch.zeros(n, dtype=torch.bool)
         td = TensorDict({
-            "state": st,
-            # the benchmark's goal is a later frame; only Two-Room records a commanded target
-            "goal_state": (torch.from_numpy(goal[o:o + n].astype(np.float64)) if goal is not None
-                           else torch.full_like(st, float("nan"))),
+            "state": torch.from_numpy(state[o:o + n]),
+            "goal_state": torch.from_numpy(goal[o:o + n]),
             "action": torch.from_numpy(cols["action"][o:o + n].astype(np.float32)),
             "episode": torch.full((n,), e, dtype=torch.int64), "step": torch.arange(n),
-            "is_first": flags.clone().index_fill_(0, torch.tensor([0]), True),
-            "is_last": flags.clone().index_fill_(0, torch.tensor([n - 1]), True),
-            "truncated": flags.clone().index_fill_(0, torch.tensor([n - 1]), True),
-            "terminated": flags.clone(), "source": source[o:o + n],
+            "is_first": edge.clone().index_fill_(0, torch.tensor([0]), True),
+            "is_last": edge.clone().index_fill_(0, torch.tensor([n - 1]), True),
+            "terminated": torch.from_numpy(terminated.copy()), "truncated": torch.from_numpy(truncated),
+            "source": source[o:o + n],
         }, [n])
-        episodes.append((td, None))
+        episodes.append((td, bool(terminated.any()) if "terminated" in cols else None))
     return episodes, source[:1], f"resense:{path.resolve()}"
 
 
@@ -133,7 +160,7 @@ def resense(src, name: str, out, workers: int = 2, progress: bool = True, **sens
     """Re-sense a dataset folder or HDF5 file on scene ``name`` into the folder ``out`` (resumable)."""
     from torchrl_pcjepa.env import ENV_NAMES, make_env
 
-    if name not in HDF5_STATE_COLUMNS:
+    if name not in HDF5_LAYOUTS:
         raise ValueError(f"unknown env {name!r}; valid names: {', '.join(ENV_NAMES)}")
     env = make_env(name, **sensor_kwargs)
     episodes, source, origin = _episodes_from_input(src, name)

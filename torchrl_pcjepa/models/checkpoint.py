@@ -1,13 +1,16 @@
 """World-model checkpoints: weights in safetensors plus a JSON card, written atomically.
 
-``NAME.safetensors`` holds the weights; ``NAME.json`` the format tag, the configuration, the scene,
-its workspace affine, the dataset's action statistics and the training position. A checkpoint is
-rebuilt from these two files alone.
+``NAME.safetensors`` holds the weights; ``NAME.json`` the format tag, the architecture version, the
+configuration (frameskip and context included), the scene, its workspace affine, the dataset's action
+statistics, the weights' SHA-256 and the training position. A checkpoint is rebuilt from these two
+files alone, and a card whose weights, statistics or architecture do not match is refused.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 from pathlib import Path
 
@@ -22,6 +25,9 @@ __all__ = ["CheckpointError", "CARD_FORMAT", "save_world_model", "load_world_mod
 
 CARD_FORMAT = "torchrl-pcjepa-world-model"
 CARD_VERSION = 1
+# 2: the reference predictor block (affine LayerNorms inside attention and MLP, qkv without bias,
+# output dropout, time embedding at std 1) and Point-Delta-JEPA predicting over its whole window.
+ARCHITECTURE = 2
 
 
 class CheckpointError(ValueError):
@@ -42,6 +48,14 @@ def _paths(path) -> tuple[Path, Path]:
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
 
 
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) -> Path:
     """Write ``path.safetensors`` then ``path.json`` (the card last: a card always has its weights)."""
     weights, card = _paths(path)
@@ -49,11 +63,13 @@ def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) ->
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     _atomic(weights, lambda p: save_file(state, str(p)))
     cfg = model.cfg
-    body = {"format": CARD_FORMAT, "version": CARD_VERSION, "model": cfg.model, "scene": cfg.scene,
-            "config": cfg.to_dict(),
+    body = {"format": CARD_FORMAT, "version": CARD_VERSION, "architecture": ARCHITECTURE,
+            "model": cfg.model, "scene": cfg.scene, "config": cfg.to_dict(),
+            "frameskip": cfg.predictor.frameskip, "context": cfg.predictor.context,
             "workspace": {"centre": list(cfg.encoder.centre), "scale": cfg.encoder.scale},
             "action_mean": list(map(float, action_mean)), "action_std": list(map(float, action_std)),
-            "weights": weights.name, "weights_bytes": weights.stat().st_size, **info}
+            "weights": weights.name, "weights_bytes": weights.stat().st_size,
+            "weights_sha256": _sha256(weights), **info}
     _atomic(card, lambda p: p.write_text(json.dumps(body, indent=1)))
     return card
 
@@ -77,10 +93,14 @@ class WorldModel:
         return torch.tensor(self.card["action_std"], dtype=torch.float32)
 
     def check_env(self, env) -> None:
-        """Refuse an env of another scene than the one the model was trained on."""
-        name = getattr(getattr(env, "scene", None), "name", None)
+        """Refuse an env of another scene, or with another action size, than the model's."""
+        scene = getattr(env, "scene", None)
+        name = getattr(scene, "name", None)
         if name != self.scene:
             raise CheckpointError(f"checkpoint was trained on scene {self.scene!r}, the env is {name!r}")
+        if scene.action_dim != len(self.card["action_mean"]):
+            raise CheckpointError(f"checkpoint has actions of {len(self.card['action_mean'])} values, the "
+                                  f"{name} env takes {scene.action_dim}")
 
 
 def load_world_model(path, env=None, device="cpu") -> WorldModel:
@@ -102,12 +122,20 @@ def load_world_model(path, env=None, device="cpu") -> WorldModel:
                               f"(format {card.get('format') if isinstance(card, dict) else None!r})")
     if card.get("version") != CARD_VERSION:
         raise CheckpointError(f"{card_path} has card version {card.get('version')}, expected {CARD_VERSION}")
+    if card.get("architecture", 1) != ARCHITECTURE:
+        raise CheckpointError(f"{card_path} holds a model of architecture {card.get('architecture', 1)}; "
+                              f"this version builds architecture {ARCHITECTURE} (the reference predictor "
+                              "block), whose weights differ: retrain the model")
+    _check_statistics(card_path, card)
     weights = card_path.with_name(card["weights"])
     if not weights.exists():
         raise CheckpointError(f"{card_path} names weights {weights.name} that do not exist")
     if weights.stat().st_size != card["weights_bytes"]:
         raise CheckpointError(f"{weights} is truncated: {weights.stat().st_size} bytes, "
                               f"{card['weights_bytes']} expected")
+    if "weights_sha256" in card and _sha256(weights) != card["weights_sha256"]:
+        raise CheckpointError(f"{weights} does not match the SHA-256 recorded in {card_path.name}: "
+                              "the weights were changed or damaged")
     try:
         state = load_file(str(weights))
     except (SafetensorError, OSError) as err:
@@ -121,3 +149,17 @@ def load_world_model(path, env=None, device="cpu") -> WorldModel:
     if env is not None:
         wm.check_env(env)
     return wm
+
+
+def _check_statistics(card_path: Path, card: dict) -> None:
+    """Action statistics sized for the model's blocks, finite, and with positive spreads."""
+    mean, std = card.get("action_mean"), card.get("action_std")
+    block = card["config"]["predictor"]["action_dim"]
+    fs = card["config"]["predictor"].get("frameskip", 5)
+    if not isinstance(mean, list) or not isinstance(std, list) or len(mean) != len(std) \
+            or len(mean) * fs != block:
+        raise CheckpointError(f"{card_path}: action statistics do not match the model's blocks of {block} "
+                              f"values ({fs} × the action size)")
+    if not all(math.isfinite(x) for x in mean + std) or min(std) <= 0:
+        raise CheckpointError(f"{card_path}: action statistics must be finite with positive std, got "
+                              f"mean {mean}, std {std}")

@@ -71,8 +71,9 @@ class PredictorConfig:
     head_dim: int = 64
     mlp: int = 2048
     dropout: float = 0.1
-    context: int = 3
-    action_dim: int = 10  # 5 raw actions × the scene's action size
+    context: int = 3  # latents the predictor sees; Point-Delta-JEPA: its whole window less one
+    frameskip: int = 5  # raw env steps per model step
+    action_dim: int = 10  # frameskip raw actions × the scene's action size
     action_conv: int = 10
     action_hidden: int = 768
     projector_hidden: int = 2048
@@ -103,7 +104,9 @@ class TrainConfig:
     batch_size: int = 128
     warmup: float = 0.01
     epochs: int = 10
+    schedule_epochs: int | None = None  # the cosine schedule's length; None: ``epochs``
     grad_clip: float = 1.0
+    precision: str = "bf16"  # autocast dtype of the forward pass, on GPUs and CPUs alike; or "fp32"
     window: int = 4
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
@@ -156,16 +159,22 @@ def preset(name: str, scene: str, model: str = "point-lewm", action_size: int = 
         >>> cfg = preset("paper", "cube", "point-delta-jepa", action_size=5)
         >>> cfg.encoder.tokens, cfg.encoder.radius, cfg.predictor.action_dim, cfg.train.window
         (512, 0.03, 25, 6)
+        >>> cfg.predictor.context, cfg.train.epochs, cfg.train.schedule_epochs
+        (5, 10, 50)
     """
     _check(model, name, scene)
     geo = SCENE_GEOMETRY[scene]
     cfg = WorldModelConfig(model=model, scene=scene, preset=name)
     cfg.encoder = dataclasses.replace(cfg.encoder, tokens=geo.tokens, radius=geo.radius,
                                       centre=geo.centre, scale=geo.scale)
-    cfg.predictor.action_dim = 5 * action_size
+    cfg.predictor.action_dim = cfg.predictor.frameskip * action_size
     if model == "point-delta-jepa":
         cfg.objective.kind = "action"
         cfg.train.window = 6
+        cfg.predictor.context = 5  # the reference predicts over the whole window
+    if scene == "cube":
+        # The paper's Cube models follow a 50-epoch cosine schedule, checkpointed at epoch 10.
+        cfg.train.schedule_epochs = 50
     return cpu_preset(cfg) if name == "cpu" else cfg
 
 
@@ -187,5 +196,5 @@ def cpu_preset(cfg: WorldModelConfig) -> WorldModelConfig:
                                         action_hidden=192, projector_hidden=512)
     cfg.objective = dataclasses.replace(o, decoder_depth=2, decoder_heads=4, decoder_head_dim=32,
                                         decoder_ffn=256, sigreg_projections=256)
-    cfg.train = dataclasses.replace(t, lr=3e-4, batch_size=32, epochs=4)
+    cfg.train = dataclasses.replace(t, lr=3e-4, batch_size=32, epochs=4, schedule_epochs=None)
     return cfg

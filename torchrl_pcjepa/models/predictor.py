@@ -2,7 +2,9 @@
 
 Each block applies AdaLN-zero conditioning: the frame's action embedding produces a shift, a scale
 and a gate for the attention and the MLP branches, from a zero-initialised linear map, so an
-untrained predictor starts as the identity on its input (SPEC §4).
+untrained predictor starts as the identity on its input (SPEC §4). Inside each branch the block
+follows the reference: the modulated input passes an affine LayerNorm, qkv has no bias, and dropout
+acts on the attention weights, the attention output and after the MLP.
 """
 
 from __future__ import annotations
@@ -53,10 +55,11 @@ class AdaLNBlock(nn.Module):
         self.heads, self.head_dim, self.causal, self.dropout = heads, head_dim, causal, dropout
         self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False)
-        self.qkv = nn.Linear(width, 3 * heads * head_dim)
-        self.out = nn.Linear(heads * head_dim, width)
-        self.mlp = nn.Sequential(nn.Linear(width, mlp), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(mlp, width))
+        self.attn_norm = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * heads * head_dim, bias=False)
+        self.out = nn.Sequential(nn.Linear(heads * head_dim, width), nn.Dropout(dropout))
+        self.mlp = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, mlp), nn.GELU(), nn.Dropout(dropout),
+                                 nn.Linear(mlp, width), nn.Dropout(dropout))
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 6 * width))
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
@@ -78,7 +81,7 @@ class AdaLNBlock(nn.Module):
         """
         n, t, _ = x.shape
         s1, c1, rest = mod.split([x.shape[-1], x.shape[-1], 4 * x.shape[-1]], -1)
-        q, k, v = (self.qkv(_modulate(self.norm1(x), s1, c1))
+        q, k, v = (self.qkv(self.attn_norm(_modulate(self.norm1(x), s1, c1)))
                    .view(n, t, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4))
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
@@ -123,8 +126,7 @@ class Predictor(nn.Module):
     def __init__(self, cfg: PredictorConfig, max_frames: int = 16) -> None:
         super().__init__()
         self.cfg = cfg
-        self.time = nn.Parameter(torch.zeros(1, max_frames, cfg.width))
-        nn.init.trunc_normal_(self.time, std=0.02)
+        self.time = nn.Parameter(torch.randn(1, max_frames, cfg.width))  # std 1, as the reference
         self.blocks = nn.ModuleList(
             AdaLNBlock(cfg.width, cfg.heads, cfg.head_dim, cfg.mlp, cfg.dropout, causal=True)
             for _ in range(cfg.depth))

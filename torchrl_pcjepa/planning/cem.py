@@ -25,7 +25,12 @@ __all__ = ["CEMConfig", "LatentCEM"]
 
 @dataclass
 class CEMConfig:
-    """SPEC §8: 300 samples, 30 iterations, top 30, horizon 5, N(0, 1) start, sample 0 the mean."""
+    """SPEC §8: 300 samples, 30 iterations, top 30, horizon 5, N(0, 1) start, sample 0 the mean.
+
+    ``clip``: keep candidates inside the z-scored image of the raw action box. The paper's CEM
+    (stable-worldmodel's) never clips, so the default does not; either way :class:`LatentMPC`
+    clamps the raw actions it hands the env to [-1, 1], the envs' action spec.
+    """
 
     samples: int = 300
     iterations: int = 30
@@ -33,6 +38,7 @@ class CEMConfig:
     horizon: int = 5
     init_std: float = 1.0
     precision: str = "bf16"  # or "fp32": the dtype of the rollouts
+    clip: bool = False
     mppi_temperature: float | None = None  # None: elites refit by their plain mean and std
     warm_start: bool = False
 
@@ -93,7 +99,9 @@ class LatentCEM(MPCPlannerBase):
         for it in range(c.iterations):
             eps = torch.randn(b, c.samples, c.horizon, a, generator=self.generator)
             eps[:, 0] = 0  # sample 0 is the current mean
-            plans = torch.maximum(torch.minimum(mean + std * eps, self.high), self.low)
+            plans = mean + std * eps
+            if c.clip:
+                plans = torch.maximum(torch.minimum(plans, self.high), self.low)
             cost = self.terminal_cost(td, plans)
             if not torch.isfinite(cost).all():
                 raise FloatingPointError(f"non-finite terminal cost at CEM iteration {it}")

@@ -1,0 +1,142 @@
+"""Windows per second of a CPU-preset training step: the earlier step against today's, in one run.
+
+    python benchmarks/training.py [--scene tworoom] [--batch 32] [--repeats 5]
+
+The earlier step is fp32 with the tokenizer as first written (``amax`` pooling, the second MLP
+applied to ``[f, max f]`` at every point); today's pools with ``max(...).values``, applies the
+pooled half of that linear map once per group, and runs under bfloat16 autocast (the CPU preset's
+``TrainConfig.precision``). The two are timed alternately on the same batch, so a machine shared
+with other jobs slows both alike; the table also splits today's step into its parts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+
+from timing import median_seconds
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.models import PointJEPA, preset
+from torchrl_pcjepa.models import encoder as encoder_module
+from torchrl_pcjepa.models.grouping import group
+from torchrl_pcjepa.models.objectives import sigreg
+
+
+def _earlier_tokenizer(self, offsets):
+    f = self.first(offsets)
+    g = f.amax(-2, keepdim=True).expand_as(f)
+    return self.second(torch.cat([f, g], -1)).amax(-2)
+
+
+def _windows(scene: str, batch: int, steps: int, seed: int = 0) -> dict:
+    """``batch`` windows of ``steps`` scans 5 random actions apart, and z-scored-sized action blocks."""
+    env = make_env(scene, seed=seed)
+    rng = np.random.default_rng(seed)
+    clouds = []
+    for _ in range(batch):
+        td = env.reset()
+        frames = [td["point_cloud"]]
+        for _ in range(steps - 1):
+            for _ in range(5):
+                td = env.step(td.set("action", torch.as_tensor(
+                    rng.uniform(-1, 1, env.scene.action_dim), dtype=torch.float32)))["next"]
+            frames.append(td["point_cloud"])
+        clouds.append(torch.stack(frames))
+    return {"point_cloud": torch.stack(clouds),
+            "action": torch.randn(batch, steps, 5 * env.scene.action_dim)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="tworoom")
+    ap.add_argument("--batch", type=int, default=32, help="windows per step (the CPU preset's batch)")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    cfg = preset("cpu", args.scene)
+    batch = _windows(args.scene, args.batch, cfg.train.window)
+    load = os.getloadavg()[0]
+
+    def step_fn(earlier: bool):
+        torch.manual_seed(0)
+        model = PointJEPA(cfg).train()
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
+        autocast = nullcontext() if earlier else torch.autocast("cpu", dtype=torch.bfloat16)
+
+        def step():
+            saved = encoder_module.Tokenizer.forward
+            if earlier:
+                encoder_module.Tokenizer.forward = _earlier_tokenizer
+            try:
+                with autocast:
+                    losses = model.loss(batch)
+                opt.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                opt.step()
+            finally:
+                encoder_module.Tokenizer.forward = saved
+            return float(losses["loss"])
+
+        return step
+
+    steps = {"earlier": step_fn(True), "today": step_fn(False)}
+    for fn in steps.values():
+        fn()  # numba and allocator warm-up
+    times: dict = {k: [] for k in steps}
+    for _ in range(args.repeats):  # alternate, so that contention hits both
+        for k, fn in steps.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+
+    # where today's step goes
+    model = PointJEPA(cfg).train()
+    clouds = batch["point_cloud"].reshape(-1, *batch["point_cloud"].shape[-2:])
+    e = cfg.encoder
+    bf16 = lambda: torch.autocast("cpu", dtype=torch.bfloat16)  # noqa: E731
+
+    def encoder_fb():
+        with bf16():
+            z = model.projector(model.encoder(clouds))
+        z.float().sum().backward()
+
+    z = torch.randn(args.batch, cfg.train.window, e.latent, requires_grad=True)
+
+    def predictor_fb():
+        with bf16():
+            p = model.predict(z[:, :model.context], batch["action"][:, :model.context])
+        p.float().sum().backward()
+
+    def sigreg_fb():
+        sigreg(z.transpose(0, 1), cfg.objective.sigreg_projections, cfg.objective.sigreg_knots).backward()
+
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
+    for p in model.parameters():
+        p.grad = torch.zeros_like(p)
+    parts = {
+        "grouping (FPS + ball query)": lambda: group(clouds, e.tokens, e.radius, e.group_size, 1),
+        "encoder + projector fwd+bwd (incl. grouping)": encoder_fb,
+        "predictor fwd+bwd": predictor_fb,
+        "SIGReg fwd+bwd": sigreg_fb,
+        "AdamW step": opt.step,
+    }
+    windows = args.batch
+    print(f"scene {args.scene}, CPU preset, {windows} windows × {cfg.train.window} frames per step, "
+          f"{torch.get_num_threads()} threads, load average {load:.2f} at start\n")
+    print("| step | s/step (median) | windows/s | ratio |")
+    print("|---|---|---|---|")
+    for k in steps:
+        print(f"| {k} | {med[k]:.3f} | {windows / med[k]:.1f} | {med['earlier'] / med[k]:.2f}x |")
+    print("\n| part of today's step | s (median) |")
+    print("|---|---|")
+    for name, fn in parts.items():
+        print(f"| {name} | {median_seconds(fn, args.repeats):.3f} |")
+
+
+if __name__ == "__main__":
+    main()

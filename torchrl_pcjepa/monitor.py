@@ -1,0 +1,102 @@
+"""Signals that predict planning, measured on validation episodes while a world model trains.
+
+A model is judged by planning success, and its losses do not rank checkpoints by it (validation
+prediction loss can rise while planning improves). :class:`PlanningMonitor` fixes, once per run,
+start–goal pairs from the validation episodes (the protocol's: same episode, 25 env steps apart) and
+reports for a model:
+
+- ``open_loop_error``: the squared distance between the latent predicted after the dataset's own 5
+  action blocks and the encoded goal frame, relative to the start's squared distance to it (0: the
+  predictor follows the real dynamics; 1: no better than not moving);
+- ``data_cost`` and ``plan_cost``: the terminal cost of the dataset's actions and of the CEM plan
+  (medians over the pairs); a plan far cheaper than the actions that really reach the goal means
+  the planner exploits the predictor's errors;
+- ``success``: the protocol's episode (CEM, 50 env steps) in the simulator on the first pairs.
+
+Examples:
+    >>> mon = PlanningMonitor(open_dataset("data/tworoom"), val_episodes, pairs=16)  # doctest: +SKIP
+    >>> mon(model, action_mean, action_std)["success"]                             # doctest: +SKIP
+    0.5
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from torchrl_pcjepa.data.dataset import Dataset, ranges_to_cloud
+
+__all__ = ["PlanningMonitor"]
+
+
+class PlanningMonitor:
+    """Planning signals of a model on fixed validation pairs.
+
+    Args:
+        dataset: the training dataset folder, opened.
+        episodes: ids of the validation episodes the pairs come from.
+        pairs: how many start–goal pairs (costs and open-loop error).
+        sim_episodes: how many of them also run as protocol episodes in the simulator (0: none).
+        offset: env steps from start to goal (the protocol's 25).
+        iterations: CEM iterations per solve (the protocol's 30).
+        seed: draws the pairs and seeds the planner.
+    """
+
+    def __init__(self, dataset: Dataset, episodes, pairs: int = 16, sim_episodes: int = 8,
+                 offset: int = 25, iterations: int = 30, seed: int = 0) -> None:
+        bounds = dataset.episode_bounds[torch.as_tensor(episodes, dtype=torch.int64)]
+        starts = [int(s) + t for s, n in bounds.tolist() for t in range(int(n) - offset)]
+        if not starts:
+            raise ValueError(f"no validation episode is longer than the goal offset of {offset} steps")
+        rng = np.random.default_rng(seed)
+        self.rows = np.asarray(starts)[rng.choice(len(starts), pairs, replace=len(starts) < pairs)]
+        self.offset, self.iterations, self.seed = offset, iterations, seed
+        self.sim_episodes = min(sim_episodes, pairs)
+        frames = dataset.frames
+        directions = dataset.directions()
+        rows = torch.as_tensor(self.rows)
+        self.start_cloud = ranges_to_cloud(frames["ranges"][rows], directions)
+        self.goal_cloud = ranges_to_cloud(frames["ranges"][rows + offset], directions)
+        self.raw_actions = frames["action"][rows[:, None] + torch.arange(offset)]  # (P, offset, A)
+        self.start_state = frames["state"][rows].numpy()
+        self.goal_state = frames["state"][rows + offset].numpy()
+        self.scene = dataset.scene
+        self._env = None
+
+    def __call__(self, model, action_mean: torch.Tensor, action_std: torch.Tensor) -> dict:
+        from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
+
+        model = model.eval()
+        fs = model.cfg.predictor.frameskip
+        p = len(self.rows)
+        mean, std = action_mean.float().repeat(fs), action_std.float().repeat(fs)
+        with torch.no_grad():
+            z0, zg = model.encode(self.start_cloud), model.encode(self.goal_cloud)
+            blocks = (self.raw_actions.reshape(p, self.offset // fs, -1) - mean) / std
+            pred = model.rollout(z0[:, None], blocks[:, :0], blocks)[:, -1]
+        data_cost = (pred - zg).square().sum(-1)
+        start_cost = (z0 - zg).square().sum(-1).clamp_min(1e-12)
+        latent = LatentEnv(model, action_mean, action_std)
+        cfg = CEMConfig(iterations=self.iterations, horizon=self.offset // fs)
+        planner = LatentCEM(latent, cfg, seed=self.seed)
+        td = latent.initial_state(z0, zg)
+        plan = planner(td)["plan"]
+        plan_cost = planner.terminal_cost(td, plan[:, None]).squeeze(1)
+        out = {"open_loop_error": float((data_cost / start_cost).median()),
+               "data_cost": float(data_cost.median()), "plan_cost": float(plan_cost.median()),
+               "plan_below_data": float((plan_cost < data_cost).float().mean())}
+        if self.sim_episodes:
+            out["success"] = self._success(model, action_mean, action_std)
+        return out
+
+    def _success(self, model, action_mean, action_std) -> float:
+        from torchrl_pcjepa.evaluate import EvalConfig, mpc_policy, play_episode
+        from torchrl_pcjepa.env import make_env
+
+        cfg = EvalConfig(goal_offset=self.offset)
+        if self._env is None:
+            self._env = make_env(self.scene, max_episode_steps=10 * cfg.budget)
+        env, policy = mpc_policy(self._env, model, action_mean, action_std, cfg)
+        wins = [play_episode(env, policy, cfg, self.start_state[i], self.goal_state[i], self.seed + i)[0]
+                for i in range(self.sim_episodes)]
+        return float(np.mean(wins))
