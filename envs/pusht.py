@@ -2,8 +2,9 @@
 
 The dynamics reproduce the image benchmark substep for substep (SPEC §1): a fresh pymunk space is
 built on every ``set_state`` so that no contact or solver cache of an earlier trajectory leaks into
-the next one. A light MuJoCo scene mirrors the table, its walls, the T and the pusher as geometry
-(mocap bodies, never stepped) so that a range sensor has something to see.
+the next one, and stepped once after the state is written, as the benchmark restores a state. A
+light MuJoCo scene mirrors the table, its walls, the T and the pusher as geometry (mocap bodies,
+never stepped) so that a range sensor has something to see.
 """
 
 from __future__ import annotations
@@ -130,8 +131,11 @@ class PushT(Scene):
     """Push-T with the benchmark's pymunk dynamics.
 
     ``state`` = agent xy, block xy (the T body's origin, centre of the bar's top edge), block angle
-    mod 2π, agent velocity (px, rad, px/s); goal states have the same layout. Actions are relative:
-    the PD target of one env step is ``agent_xy + 100 a`` (not clipped).
+    mod 2π, agent velocity (px, rad, px/s); goal states have the same layout. ``set_state`` takes the
+    block's angle unreduced (a recording's raw angle restores it bit for bit) and ``get_state`` then
+    returns the state as written, angle mod 2π. Actions are relative: the PD target of one env step
+    is ``agent_xy + 100 a`` (not clipped), computed in the action's precision as the benchmark does
+    (float32 actions, as its ``World`` passes them, round the PD arithmetic to float32).
 
     Examples:
         >>> scene = PushT()

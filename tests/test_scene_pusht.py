@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
 
-from envs.pusht import PushT, px_to_world
+from envs.pusht import BAR, STEM, WALLS, PushT, px_to_world, wrap_angle
 
 FAR = [100.0, 100.0, 380.0, 150.0, 0.0, 0.0, 0.0]  # agent well away from the T
+# Episodes stepped by stable-worldmodel 0.1.1's own Push-T env (tests/data/record_swm.py).
+BENCHMARK = Path(__file__).parent / "data" / "swm_pusht_walls.npz"
 
 
 @pytest.fixture
@@ -233,3 +237,55 @@ def test_render(scene):
     assert tuple(img[200, 50]) == (65, 105, 225)  # pusher at canvas (100, 400)
     colours = {tuple(c) for c in img.reshape(-1, 3)}
     assert {(119, 136, 153), (144, 238, 144), (211, 211, 211), (255, 255, 255)} <= colours
+
+
+@pytest.fixture(scope="module")
+def benchmark():
+    with np.load(BENCHMARK) as rec:
+        return dict(rec)
+
+
+def _wall_gap(state) -> float:
+    """How far (px) the T's nearest corner is from the surface of the nearest wall."""
+    c, s = np.cos(state[4]), np.sin(state[4])
+    corners = state[2:4] + np.array(BAR + STEM) @ np.array([[c, s], [-s, c]])
+    lo, hi = WALLS[0][1][0], WALLS[2][1][0]  # the walls' centre lines, x and y alike
+    return float(np.minimum(corners - lo, hi - corners).min()) - 2.0  # wall radius 2 px
+
+
+def test_restoring_a_moving_state_matches_the_benchmark(scene, benchmark):
+    # The benchmark writes a state and steps its space once: the pusher moves on by velocity·dt and
+    # the T's resting contacts with the wall are recorded before the first action.
+    states, actions, nexts = (benchmark[k] for k in ("restore_state", "restore_action", "restore_next"))
+    assert all(-3.0 < _wall_gap(s) < 0.5 for s in states)  # the T touching or pressed into a wall
+    assert (np.abs(states[:, 5:]) > 1.0).all()  # the pusher moving
+    assert (np.abs(states[:, 4]) >= 2 * np.pi).any() or (states[:, 4] < 0).any()  # raw angles
+    for s, a, n in zip(states, actions, nexts):
+        scene.set_state(s)
+        got = scene.get_state()
+        assert np.array_equal(got[[0, 1, 2, 3, 5, 6]], s[[0, 1, 2, 3, 5, 6]]) and got[4] == s[4] % (2 * np.pi)
+        scene.step(a)
+        assert np.array_equal(scene.get_state(), n), (s, scene.get_state() - n)
+
+
+@pytest.mark.parametrize("actions", ["action32", "action64"])
+def test_benchmark_episodes_pressing_the_t_into_walls_replay(scene, benchmark, actions):
+    # float32 actions are those the benchmark's World feeds its env; its PD arithmetic then runs in
+    # float32, which the scene follows.
+    key = "" if actions == "action32" else "64"
+    states, raw, acts = benchmark["state" + key], benchmark["raw_angle" + key], benchmark[actions]
+    assert acts.dtype == (np.float32 if key == "" else np.float64)
+    assert len(states) >= 8 and acts.shape[1] >= 100
+    for ep in range(len(states)):
+        assert min(_wall_gap(s) for s in states[ep]) < 0.5, ep  # every episode presses the T on a wall
+        start = states[ep, 0].copy()
+        start[4] = raw[ep, 0]
+        scene.set_state(start)
+        replay = [scene.get_state()]
+        for a in acts[ep]:
+            scene.step(a)
+            replay.append(scene.get_state())
+        replay = np.array(replay)
+        px = np.abs(replay[:, :4] - states[ep][:, :4]).max()
+        rad = np.abs(wrap_angle(replay[:, 4] - states[ep][:, 4])).max()
+        assert px <= 1e-6 and rad <= 1e-9, (ep, px, rad)

@@ -37,16 +37,11 @@ T_VERTICES = np.array([(-60, 30), (60, 30), (60, 0), (-60, 0), (-15, 30), (-15, 
                       dtype=np.float64)
 
 
-def tee_vertices(state) -> np.ndarray:
-    """The T's corners (8, 2) in canvas px for a Push-T state."""
+def wall_gap(state) -> float:
+    """How far (px) the T's nearest corner is from the surface of the nearest wall (radius 2)."""
     c, s = np.cos(state[4]), np.sin(state[4])
-    return state[2:4] + T_VERTICES @ np.array([[c, s], [-s, c]])
-
-
-def touches_wall(states, margin: float = 3.0) -> bool:
-    """Whether some corner of the T comes within ``margin`` px of a wall's centre line (radius 2)."""
-    v = np.concatenate([tee_vertices(s) for s in states])
-    return bool((v.min() < WALL_LO + margin) or (v.max() > WALL_HI - margin))
+    corners = state[2:4] + T_VERTICES @ np.array([[c, s], [-s, c]])
+    return float(np.minimum(corners - WALL_LO, WALL_HI - corners).min()) - 2.0
 
 
 def pusher_action(rng, env, aim) -> np.ndarray:
@@ -64,7 +59,8 @@ def pusher_action(rng, env, aim) -> np.ndarray:
     return np.clip((want - agent) / 100.0 + rng.normal(0.0, 0.15, 2), -1.0, 1.0)
 
 
-def record_pusht_walls(episodes: int = 32, steps: int = 120):
+def record_pusht_walls(episodes: int = 32, steps: int = 120) -> None:
+    """Write ``swm_pusht_walls.npz``: a quarter of the episodes with float64 actions, the rest float32."""
     env = gym.make("swm/PushT-v1").unwrapped
     aims = np.array([[0, 0], [511, 0], [0, 511], [511, 511], [256, 0], [0, 256], [511, 256], [256, 511]],
                     dtype=np.float64)
@@ -91,7 +87,7 @@ def record_pusht_walls(episodes: int = 32, steps: int = 120):
             raws.append(info["block_pose"][2])
             actions.append(a)
         states = np.array(states)
-        if not touches_wall(states):
+        if min(wall_gap(x) for x in states) > 0.5:
             continue
         out[32 if dtype == np.float32 else 64].append((states, np.array(raws), np.array(actions)))
     arrays = {}
@@ -106,14 +102,17 @@ def record_pusht_walls(episodes: int = 32, steps: int = 120):
 def record_restores(env, episodes) -> dict:
     """The benchmark restoring moving states of the T against a wall, then stepping one action.
 
-    From each episode the state two steps after the T first touches a wall (the pusher moving, the
-    T pressed into the wall) is written by the env's reset, with the raw angle, toward a goal far
+    From each episode the first state with the T touching a wall or pressed up to 3 px into it
+    while the pusher moves is written by the env's reset, with the raw angle, toward a goal far
     from both; ``restore_next`` is the state one recorded action later.
     """
     goal = np.array([100.0, 100.0, 300.0, 300.0, 1.0, 0.0, 0.0])
     cases = {"restore_state": [], "restore_action": [], "restore_next": []}
     for states, raws, actions in episodes:
-        t = next(i for i in range(len(actions)) if touches_wall(states[i:i + 1], margin=2.5)) + 2
+        t = next((i for i in range(len(actions))
+                  if -3.0 < wall_gap(states[i]) < 0.5 and (np.abs(states[i, 5:]) > 1.0).all()), None)
+        if t is None:  # the T went from clear of the walls to deeper than 3 px in one step
+            continue
         start = states[t].copy()
         start[4] = raws[t]
         env.reset(seed=0, options={"state": start, "goal_state": goal})

@@ -56,6 +56,8 @@ def _hdf5_states(name: str, cols: dict, path) -> tuple[np.ndarray, np.ndarray | 
         if (both < 0).any() or (both > ARENA).any():
             # The legacy env is another scene (a 512 px pymunk arena, its door in the middle of the
             # wall): placed in ours, its positions would land outside the walls or in the wrong room.
+            # Its targets are drawn in the other room, across its wall at 247 px, so every legacy
+            # episode reaches past 224 px.
             raise DatasetError(
                 f"{path}: Two-Room positions ({keys[0]!r}) span {both.min():.1f} to {both.max():.1f} px, "
                 f"outside the {ARENA:.0f} px arena of swm/TwoRoom-v1 that this scene reproduces; "
@@ -132,23 +134,23 @@ def _episodes_from_input(src, name: str):
     if goal is None:  # the file names no goal state: unknown, not the origin
         goal = np.full_like(state, np.nan)
     # The env's own flags per row: terminated is the task's success, truncated the step cap.
-    flag = {k: cols[k].astype(bool) if k in cols else np.zeros(len(state), bool)
-            for k in ("terminated", "truncated")}
+    recorded = {k: cols[k].astype(bool) if k in cols else np.zeros(len(state), bool)
+                for k in ("terminated", "truncated")}
     source = TensorDict({k.replace("/", "."): torch.from_numpy(v) for k, v in cols.items()},
                         [len(state)])
     episodes = []
     for e, (o, n) in enumerate(zip(offsets.tolist(), lengths.tolist())):
-        terminated, truncated = flag["terminated"][o:o + n], flag["truncated"][o:o + n].copy()
+        terminated, truncated = recorded["terminated"][o:o + n], recorded["truncated"][o:o + n].copy()
         # An episode the env did not end by success was cut where its recording stops.
         truncated[-1] |= not terminated[-1]
-        edge = torch.zeros(n, dtype=torch.bool)
+        flags = torch.zeros(n, dtype=torch.bool)
         td = TensorDict({
             "state": torch.from_numpy(state[o:o + n]),
             "goal_state": torch.from_numpy(goal[o:o + n]),
             "action": torch.from_numpy(cols["action"][o:o + n].astype(np.float32)),
             "episode": torch.full((n,), e, dtype=torch.int64), "step": torch.arange(n),
-            "is_first": edge.clone().index_fill_(0, torch.tensor([0]), True),
-            "is_last": edge.clone().index_fill_(0, torch.tensor([n - 1]), True),
+            "is_first": flags.clone().index_fill_(0, torch.tensor([0]), True),
+            "is_last": flags.clone().index_fill_(0, torch.tensor([n - 1]), True),
             "terminated": torch.from_numpy(terminated.copy()), "truncated": torch.from_numpy(truncated),
             "source": source[o:o + n],
         }, [n])
@@ -189,10 +191,12 @@ def resense(src, name: str, out, workers: int = 2, progress: bool = True, **sens
 
 
 def replay_mismatch(dataset, episodes: int = 3) -> float:
-    """Largest |state error| when each recorded action is replayed from its recorded state.
+    """Largest |state error| when each episode's recorded actions are replayed from its first state.
 
     Zero (to float precision) means the recorded states and actions determine each other through
-    the simulator, so re-sensing states is equivalent to re-running the episodes.
+    the simulator, so re-sensing states is equivalent to re-running the episodes. The replay runs
+    on from the first state rather than restoring every row: a restore is the benchmark's (Push-T
+    steps its space once after writing a state), which a running episode never does.
     """
     from envs import make_scene
 
@@ -200,9 +204,8 @@ def replay_mismatch(dataset, episodes: int = 3) -> float:
     worst = 0.0
     for start, n, _ in dataset.meta.episodes[:episodes]:
         rows = dataset.frames[start:start + n]
-        goal = rows["goal_state"][0].numpy()
+        scene.reset_to(rows["state"][0].numpy(), np.nan_to_num(rows["goal_state"][0].numpy()))
         for t in range(n - 1):
-            scene.reset_to(rows["state"][t].numpy(), np.nan_to_num(goal))
             scene.step(rows["action"][t].numpy().astype(np.float64))
             worst = max(worst, float(np.abs(scene.get_state() - rows["state"][t + 1].numpy()).max()))
     return worst
