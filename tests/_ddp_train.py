@@ -11,9 +11,9 @@ from torchrl_pcjepa.train import train
 data, out = sys.argv[1], sys.argv[2]
 cfg = tiny_config("reacher")
 cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size = 1, 4, 4
-train(cfg, data, out, progress=False)
+train(cfg, data, out, progress=False, monitor_pairs=0)
 # DDP keeps the replicas identical: every rank must end with the same weights.
-flat = torch.cat([p.detach().flatten() for p in torch.load(f"{out}/trainer.pt", weights_only=False)["model"].values()
+flat = torch.cat([p.detach().flatten() for p in torch.load(f"{out}/trainer.pt", weights_only=True)["model"].values()
                   if p.dtype.is_floating_point])
 gathered = [torch.zeros_like(flat) for _ in range(dist.get_world_size())]
 dist.all_gather(gathered, flat)

@@ -79,3 +79,14 @@ def test_a_killed_evaluation_resumes_from_its_journal(ds, tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="another run .*config"):
         evaluate(ds.folder, EvalConfig(seeds=tuple(range(3)), episodes=3, policy="random"), out=tmp_path / "b",
                  progress=False)
+
+
+def test_seeds_default_to_the_papers_and_parse_counts_and_lists():
+    from torchrl_pcjepa.evaluate import PAPER_SEEDS, parse_seeds
+
+    assert EvalConfig().seeds == PAPER_SEEDS == (1, 25, 35, 36, 40, 42, 65, 80, 83, 99)
+    assert parse_seeds("3") == (1, 25, 35) and parse_seeds("0,7") == (0, 7)
+    with pytest.raises(ValueError, match="first N of the paper's 10 seeds"):
+        parse_seeds("11")
+    with pytest.raises(ValueError, match="distinct"):
+        parse_seeds("1,1")

@@ -178,3 +178,61 @@ def test_cpu_preset_tokens_reach_the_moving_entity(name):
         centres, _ = group(cloud, cfg.tokens, cfg.radius, cfg.group_size)
         reached.append(bool((torch.cdist(cloud[moving], centres) <= cfg.radius).any()))
     assert np.mean(reached) >= 0.7  # 64 balls reach the Two-Room agent in 40 % of these frames
+
+
+def test_predictor_block_follows_the_reference():
+    jepa = PointJEPA(preset("paper", "tworoom"))
+    blk = jepa.predictor.blocks[0]
+    assert blk.qkv.bias is None
+    assert blk.attn_norm.elementwise_affine and blk.mlp[0].elementwise_affine
+    assert isinstance(blk.out[-1], torch.nn.Dropout) and isinstance(blk.mlp[-1], torch.nn.Dropout)
+    assert float(jepa.predictor.time.std()) == pytest.approx(1.0, rel=0.05)
+
+
+def test_delta_jepa_predicts_over_its_whole_window():
+    cfg = tiny("reacher", "point-delta-jepa")
+    assert (cfg.train.window, cfg.predictor.context) == (6, 5)
+    jepa = PointJEPA(cfg).eval()
+    z = torch.randn(2, 6, 32)
+    jepa.encode = lambda clouds: z  # the loss sees these latents
+    batch = TensorDict({"point_cloud": torch.zeros(2, 6, 1, 3), "action": torch.randn(2, 6, 10)}, [2, 6])
+    with torch.no_grad():
+        before = float(jepa.loss(batch)["pred"])
+        z[:, 5] += 3.0  # the window's last frame is a prediction target
+        assert float(jepa.loss(batch)["pred"]) > before + 0.1
+
+
+def test_tokenizer_equals_its_plain_statement():
+    """The pooled half of the second MLP's first layer is applied per group: same function."""
+    tok = PointJEPA(tiny()).encoder.tokenizer
+    x = torch.randn(3, 5, 8, 3)
+    f = tok.first(x)
+    plain = tok.second(torch.cat([f, f.amax(-2, keepdim=True).expand_as(f)], -1)).amax(-2)
+    torch.testing.assert_close(tok(x), plain, atol=1e-5, rtol=1e-5)
+
+
+def test_cards_that_cannot_be_honoured_are_refused(tmp_path):
+    jepa = PointJEPA(tiny()).eval()
+    card = save_world_model(tmp_path / "m", jepa, [0.0, 0.0], [1.0, 1.0])
+    body = json.loads(card.read_text())
+    assert body["architecture"] == 2 and (body["frameskip"], body["context"]) == (5, 3)
+
+    def edited(**changes):
+        path = tmp_path / "edited.json"
+        path.write_text(json.dumps({**body, **changes}))
+        return path
+
+    with pytest.raises(CheckpointError, match="architecture 1.*retrain"):
+        load_world_model(edited(architecture=1))
+    with pytest.raises(CheckpointError, match="positive std"):
+        load_world_model(edited(action_std=[1.0, 0.0]))
+    with pytest.raises(CheckpointError, match="do not match the model's blocks"):
+        load_world_model(edited(action_mean=[0.0] * 5, action_std=[1.0] * 5))
+    with pytest.raises(CheckpointError, match="actions of 2 values, the cube env takes 5"):
+        load_world_model(edited(scene="cube"), env=make_env("cube"))
+    weights = tmp_path / "m.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-7] ^= 0x01  # one flipped bit inside a weight
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_world_model(card)

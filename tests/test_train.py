@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
+import numpy as np
+
 from conftest import tiny_config
 from torchrl_pcjepa.data.collect import collect
 from torchrl_pcjepa.models import load_world_model
@@ -32,24 +34,31 @@ def test_schedule_warms_up_then_decays_to_zero():
 
 
 def test_training_logs_checkpoints_and_reloads(reacher_ds, tmp_path):
-    row = train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False)
+    row = train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False, monitor_pairs=4,
+                monitor_episodes=1)
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [3, 6] and row == log[-1]
     for key in ("val_pred", "latent_std_mean", "sigreg", "effective_rank", "train_pred"):
         assert key in row
+    for key in ("open_loop_error", "data_cost", "plan_cost", "plan_below_data", "success"):
+        assert key in row and np.isfinite(row[key])
     wm = load_world_model(tmp_path / "run" / "model.json")
     assert wm.scene == "reacher" and wm.card["step"] == 6
     assert wm.action_mean.shape == (2,)
+    best = load_world_model(tmp_path / "run" / "best.json").card
+    chosen = max(log, key=lambda r: (r["success"], -r["open_loop_error"]))
+    assert best["step"] == chosen["step"] and best["planning"]["success"] == chosen["success"]
 
 
 def test_resume_continues_exactly_where_the_checkpoint_left(reacher_ds, tmp_path):
-    train(_cfg(), reacher_ds.folder, tmp_path / "whole", progress=False)
-    train(_cfg(), reacher_ds.folder, tmp_path / "cut", max_steps=3, progress=False)
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "whole", **kw)
+    train(_cfg(), reacher_ds.folder, tmp_path / "cut", max_steps=3, **kw)
     with pytest.raises(FileExistsError, match="--resume"):
-        train(_cfg(), reacher_ds.folder, tmp_path / "cut", progress=False)
-    train(_cfg(), reacher_ds.folder, tmp_path / "cut", resume=True, progress=False)
-    a = torch.load(tmp_path / "whole" / "trainer.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=False)["model"]
+        train(_cfg(), reacher_ds.folder, tmp_path / "cut", **kw)
+    train(_cfg(), reacher_ds.folder, tmp_path / "cut", resume=True, **kw)
+    a = torch.load(tmp_path / "whole" / "trainer.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -73,7 +82,7 @@ def test_two_gloo_processes_train_data_parallel(reacher_ds, tmp_path):
 def test_saved_models_normalise_with_statistics_of_their_own_weights(reacher_ds, tmp_path):
     from torchrl_pcjepa.data.windows import TrainingWindows
 
-    train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False)
+    train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False, monitor_pairs=0)
     model = load_world_model(tmp_path / "run" / "model.json").model
     batch = TrainingWindows(reacher_ds, 4, "train", 8, seed=5).sample()
     with torch.no_grad():
@@ -83,3 +92,50 @@ def test_saved_models_normalise_with_statistics_of_their_own_weights(reacher_ds,
     # BatchNorm's running averages after 6 steps still weigh their initial values by half; the
     # calibrated statistics put eval-mode latents on the scale the model was trained on.
     assert eval_pred == pytest.approx(train_pred, rel=0.5)
+
+
+class _Payload:
+    """Unpickling this runs a command: what a hostile trainer.pt would carry."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_trainer_state_carrying_code_is_refused_unrun(reacher_ds, tmp_path):
+    run = tmp_path / "run"
+    train(_cfg(), reacher_ds.folder, run, max_steps=3, progress=False, monitor_pairs=0)
+    marker = tmp_path / "pwned"
+    torch.save({"model": _Payload(marker)}, run / "trainer.pt")
+    with pytest.raises(ValueError, match="trainer.pt is not a trainer state"):
+        train(_cfg(), reacher_ds.folder, run, resume=True, progress=False, monitor_pairs=0)
+    assert not marker.exists()
+
+
+def test_init_from_starts_from_saved_weights_with_a_fresh_schedule(reacher_ds, tmp_path):
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "a", **kw)
+    saved = load_world_model(tmp_path / "a" / "model.json").model.state_dict()
+    cfg = _cfg()
+    cfg.train.lr = 0.0  # the weights stay where they were loaded
+    train(cfg, reacher_ds.folder, tmp_path / "b", init_from=tmp_path / "a" / "model.json", max_steps=1, **kw)
+    state = torch.load(tmp_path / "b" / "trainer.pt", weights_only=True)
+    assert state["step"] == 1 and state["scheduler"]["last_epoch"] == 1
+    assert all(torch.equal(state["model"][k], v) for k, v in saved.items() if "running" not in k
+               and "num_batches" not in k)
+    other = tiny_config("reacher")
+    other.encoder.depth = 2
+    with pytest.raises(ValueError, match="configuration differs"):
+        train(other, reacher_ds.folder, tmp_path / "c", init_from=tmp_path / "a" / "model.json", **kw)
+
+
+def test_the_schedule_can_outlast_the_run(reacher_ds, tmp_path):
+    cfg = _cfg()
+    cfg.train.schedule_epochs = 4  # 12 scheduled steps, 6 run: the rate is still at half at the end
+    row = train(cfg, reacher_ds.folder, tmp_path / "run", progress=False, monitor_pairs=0)
+    assert row["lr"] == pytest.approx(cfg.train.lr * warmup_cosine(12, cfg.train.warmup)(6), rel=1e-6)
+    cfg.train.schedule_epochs = 1
+    with pytest.raises(ValueError, match="shorter than the 2 epochs"):
+        train(cfg, reacher_ds.folder, tmp_path / "bad", progress=False, monitor_pairs=0)

@@ -136,7 +136,9 @@ class PointCloudEnv(EnvBase):
                              f"{tuple(self.action_spec.shape)}, got {tuple(action.shape)}")
         if not torch.isfinite(action).all():
             raise ValueError(f"{self.scene.name}: action contains NaN or inf: {action.tolist()}")
-        success = self.scene.step(action.detach().cpu().numpy().astype(np.float64))
+        # The action reaches the scene in the spec's float32, as the benchmark's World hands its envs
+        # their actions: Push-T's PD arithmetic runs in the action's precision.
+        success = self.scene.step(action.detach().cpu().numpy())
         self._steps += 1
         terminated = torch.tensor([success])
         truncated = torch.tensor([self._steps >= self.max_episode_steps])

@@ -110,7 +110,8 @@ def _state(path: Path):
 
 
 def _model_parts(cfg: dict) -> dict:
-    return {k: v for k, v in cfg.items() if k not in ("train", "preset")}
+    """What defines the function a model computes, in JSON's types (a card's tuples are lists)."""
+    return {k: v for k, v in json.loads(json.dumps(cfg)).items() if k not in ("train", "preset")}
 
 
 def _score(row: dict) -> tuple:

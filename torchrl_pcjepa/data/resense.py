@@ -206,6 +206,6 @@ def replay_mismatch(dataset, episodes: int = 3) -> float:
         rows = dataset.frames[start:start + n]
         scene.reset_to(rows["state"][0].numpy(), np.nan_to_num(rows["goal_state"][0].numpy()))
         for t in range(n - 1):
-            scene.step(rows["action"][t].numpy().astype(np.float64))
+            scene.step(rows["action"][t].numpy())  # float32, as the env and the benchmark step it
             worst = max(worst, float(np.abs(scene.get_state() - rows["state"][t + 1].numpy()).max()))
     return worst
