@@ -30,6 +30,11 @@ def test_random_baseline_writes_results(ds, tmp_path):
     assert (tmp_path / "e" / "success.png").read_bytes()[:4] == b"\x89PNG"
     again = evaluate(ds.folder, EvalConfig(seeds=tuple(range(2)), episodes=4, policy="random"), progress=False)
     assert again["per_seed"] == s["per_seed"]
+    from envs import make_scene
+
+    scene, states = make_scene("reacher"), ds.frames["state"].numpy()
+    solved = [scene.success(states[a], states[b]) for seed in (0, 1) for a, b in start_goal_pairs(ds, seed, 4)]
+    assert s["solved_at_start_percent"] == pytest.approx(100 * np.mean(solved))
 
 
 def test_mpc_protocol_runs_with_a_checkpoint(ds, tmp_path):

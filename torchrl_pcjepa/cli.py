@@ -94,8 +94,8 @@ def _cmd_eval(args) -> None:
     s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers)
     solve = f", mean solve {s['solve_seconds_mean']:.2f} s" if s["solve_seconds_mean"] else ""
     print(f"{s['scene']} {args.policy if args.policy == 'random' else args.planner}: success "
-          f"{s['mean']:.1f} ± {s['sd']:.1f} % over {len(cfg.seeds)} seeds × {args.episodes} episodes{solve}; "
-          f"results in {args.out}")
+          f"{s['mean']:.1f} ± {s['sd']:.1f} % over {len(cfg.seeds)} seeds × {args.episodes} episodes{solve} "
+          f"({s['solved_at_start_percent']:.1f} % of the pairs start solved); results in {args.out}")
 
 
 def _bytes_per_frame(ds) -> float:

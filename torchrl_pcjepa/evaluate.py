@@ -182,8 +182,12 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     results = {seed: [done[t[3]][0] for t in tasks if t[0] == seed] for seed in cfg.seeds}
     times = [x for t in tasks for x in done[t[3]][1]]
     rates = [100 * float(np.mean(results[s])) for s in cfg.seeds]
+    from envs import make_scene
+
+    scene = make_scene(ds.scene)
+    solved = 100 * float(np.mean([scene.success(t[1], t[2]) for t in tasks]))
     summary = {"scene": ds.scene, "checkpoint": ckpt, "config": asdict(cfg), "seeds": list(cfg.seeds),
-               "per_seed": rates,
+               "solved_at_start_percent": solved, "per_seed": rates,
                "mean": float(np.mean(rates)), "sd": float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
                "episodes": len(tasks), "solve_seconds_mean": float(np.mean(times)) if times else None}
     if out is not None:
