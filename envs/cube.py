@@ -4,6 +4,7 @@ The dynamics are ogbench's own ``CubeEnv.step`` (relative end-effector control: 
 gripper; 25 physics substeps of 0.002 s per 0.05 s control step, SPEC §1). The sensor casts into the same
 compiled ``MjModel`` through a second ``MjData``, so posing a goal or a recorded state never touches the
 physics. The translucent goal marker (alpha 0.2) and arena walls (alpha 0.1) are invisible to the sensor.
+Actions are clipped to [-1, 1]; a state the scene cannot be in, or one MuJoCo cannot simulate, is refused.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from envs.scene import Mount, Scene, render_rgb
+from envs.scene import Mount, Scene, check_simulable, refuse_resets, render_rgb
 
 with warnings.catch_warnings():
     # ogbench imports mujoco.viewer, whose glfw may warn on a headless machine (no DISPLAY).
@@ -27,6 +28,9 @@ __all__ = ["Cube"]
 NQ, NV = 21, 20
 CUBE_POS, CUBE_QUAT = slice(14, 17), slice(17, 21)
 SUCCESS_M = 0.04
+# A quaternion off unit norm by more than this is not an orientation; float32 storage of a unit one
+# is off by about 1e-7.
+QUAT_NORM_TOL = 1e-3
 MARKER_BODY = "object_target_0"
 EFFECTOR_SITE = "ur5e/robotiq/pinch"
 RENDER_SIZE = 200  # the compiled model's offscreen framebuffer (ogbench's default width and height)
@@ -34,6 +38,13 @@ RENDER_SIZE = 200  # the compiled model's offscreen framebuffer (ogbench's defau
 
 class Cube(Scene):
     """OGBench cube-single with ogbench's dynamics; ``state`` = qpos (21) then qvel (20).
+
+    ``step`` clips the action to [-1, 1] before ogbench scales it (ogbench itself would take a larger
+    action as a larger relative move, up to its workspace bounds). ``set_state`` refuses a cube
+    orientation that is not a unit quaternion (MuJoCo would silently renormalise it, a zero one to
+    the identity), a cube whose centre is below the floor, and a state MuJoCo would reset on its
+    first step (a qpos or qvel beyond 1e10, or an acceleration beyond it); ``step`` raises
+    ``ValueError`` if the simulation diverges and MuJoCo resets it.
 
     Examples:
         >>> scene = Cube()
@@ -65,6 +76,7 @@ class Cube(Scene):
         self._marker = int(m.body(MARKER_BODY).mocapid[0])
         self._floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self._geom_data = mujoco.MjData(m)
+        self._probe = mujoco.MjData(m)  # scratch for checking a state before it is set
         self.set_state(self.get_state())
 
     # -- ogbench access --------------------------------------------------------------------------
@@ -149,8 +161,19 @@ class Cube(Scene):
         self.goal_state = goal
         return goal.copy()
 
+    def check_physical(self, state) -> None:
+        norm = float(np.linalg.norm(state[CUBE_QUAT]))
+        if abs(norm - 1.0) > QUAT_NORM_TOL:
+            raise ValueError(f"cube: the cube's orientation qpos[17:21] = {state[CUBE_QUAT].tolist()} has "
+                             f"norm {norm:g}; it must be a unit quaternion (w, x, y, z)")
+        if state[CUBE_POS][2] < 0.0:
+            raise ValueError(f"cube: the cube's centre qpos[14:17] = {state[CUBE_POS].tolist()} is below "
+                             "the floor (z < 0), more than half the cube inside it")
+        check_simulable(self.name, self.model, self._probe, state[:NQ], state[NQ:])
+
     def set_state(self, state) -> None:
         s = self.check_state(state)
+        self.check_physical(s)
         env, m, d = self._env, self._env.model, self._env.data
         d.qpos[:] = s[:NQ]
         d.qvel[:] = s[NQ:]
@@ -176,7 +199,8 @@ class Cube(Scene):
         self._env.post_step()
 
     def step(self, action) -> bool:
-        self._env.step(self.check_action(action))
+        with refuse_resets(self.name, self._env.data):
+            self._env.step(self.clip_action(action))
         if self.goal_state is None:
             return False
         return self.success(self.get_state(), self.goal_state)

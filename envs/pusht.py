@@ -4,7 +4,7 @@ The dynamics reproduce the image benchmark substep for substep (SPEC §1): a fre
 built on every ``set_state`` so that no contact or solver cache of an earlier trajectory leaks into
 the next one, and stepped once after the state is written, as the benchmark restores a state. A
 light MuJoCo scene mirrors the table, its walls, the T and the pusher as geometry (mocap bodies,
-never stepped) so that a range sensor has something to see.
+never stepped) so that a range sensor has something to see. Actions are clipped to [-1, 1].
 """
 
 from __future__ import annotations
@@ -134,8 +134,14 @@ class PushT(Scene):
     mod 2π, agent velocity (px, rad, px/s); goal states have the same layout. ``set_state`` takes the
     block's angle unreduced (a recording's raw angle restores it bit for bit) and ``get_state`` then
     returns the state as written, angle mod 2π. Actions are relative: the PD target of one env step
-    is ``agent_xy + 100 a`` (not clipped), computed in the action's precision as the benchmark does
-    (float32 actions, as its ``World`` passes them, round the PD arithmetic to float32).
+    is ``agent_xy + 100 a``, computed in the action's precision as the benchmark does (float32
+    actions, as its ``World`` passes them, round the PD arithmetic to float32). The benchmark does
+    not clip; this scene clips ``a`` to [-1, 1] like every other scene, which leaves in-range actions
+    bit for bit as they are and keeps an action of 1000 from throwing the pusher 30,000 px.
+
+    Every finite state is accepted: none is impossible. The pusher is kinematic and passes through
+    the walls, it can push the T through them too, and the benchmark's own starts overlap the T
+    with a wall (about 5 % of them) or with the pusher.
 
     Examples:
         >>> scene = PushT()
@@ -262,7 +268,7 @@ class PushT(Scene):
                          b.angle % TWO_PI, a.velocity.x, a.velocity.y], dtype=np.float64)
 
     def step(self, action) -> bool:
-        a = self.check_action(action)
+        a = self.clip_action(action)
         if np.asarray(action).dtype == np.float32:
             a = a.astype(np.float32)
         # Python floats meet numpy scalars of the action's dtype here exactly as in the benchmark's

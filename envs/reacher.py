@@ -5,6 +5,7 @@ gear 0.05, Euler at 0.02 s, contacts off, wrist limited to ±160°; one env step
 two physics steps. What the range sensor sees is separate, massless geometry: a post, two link boxes
 and a finger box (``envs/assets/reacher3d.xml``). There is no target geom, so the goal never appears in
 a scan. A second ``MjData`` holds the geometry pose, so ``pose`` never disturbs the physics.
+Actions are clipped to [-1, 1]; a state MuJoCo cannot simulate is refused instead of being reset.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from importlib import resources
 import mujoco
 import numpy as np
 
-from envs.scene import Scene, oblique_mount, render_rgb
+from envs.scene import Scene, check_simulable, oblique_mount, refuse_resets, render_rgb
 
 __all__ = ["Reacher3D"]
 
@@ -36,6 +37,10 @@ class Reacher3D(Scene):
 
     Success ("qpos_match") is every joint within 0.05 rad of the goal angles, checked after each of
     the two physics substeps. The target is the wrist and fingertip positions (6).
+
+    ``step`` clips the action to [-1, 1], as dm_control's ctrl range does. ``set_state`` refuses a
+    state that MuJoCo would reset on its first step (a qpos or qvel beyond 1e10, or an acceleration
+    beyond it), and ``step`` raises ``ValueError`` if the simulation diverges and MuJoCo resets it.
 
     Examples:
         >>> scene = Reacher3D()
@@ -61,6 +66,7 @@ class Reacher3D(Scene):
         self._model = _load_model()
         self._data = mujoco.MjData(self._model)  # physics only
         self._geom = mujoco.MjData(self._model)  # geometry only (kinematics)
+        self._probe = mujoco.MjData(self._model)  # scratch for checking a state before it is set
         self._hand = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, "hand")
         self._finger = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, "finger")
         mujoco.mj_forward(self._model, self._data)
@@ -87,8 +93,12 @@ class Reacher3D(Scene):
         goal = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-WRIST_LIMIT, WRIST_LIMIT), 0.0, 0.0])
         return start, goal
 
+    def check_physical(self, state) -> None:
+        check_simulable(self.name, self._model, self._probe, state[:2], state[2:])
+
     def set_state(self, state) -> None:
         s = self.check_state(state)
+        self.check_physical(s)
         # A reset first, so the future depends on the state alone (no solver warm start, no old ctrl).
         mujoco.mj_resetData(self._model, self._data)
         self._data.qpos[:] = s[:2]
@@ -99,13 +109,14 @@ class Reacher3D(Scene):
         return np.concatenate([self._data.qpos, self._data.qvel]).astype(np.float64)
 
     def step(self, action) -> bool:
-        self._data.ctrl[:] = np.clip(self.check_action(action), -1.0, 1.0)
+        self._data.ctrl[:] = self.clip_action(action)
         # The benchmark leaves its action repeat as soon as a substep reaches the goal, so the terminal
         # state is the one of that substep, not of the full repeat.
-        for _ in range(N_SUBSTEPS):
-            mujoco.mj_step(self._model, self._data)
-            if self.goal_state is not None and self.success(self.get_state(), self.goal_state):
-                return True
+        with refuse_resets(self.name, self._data):
+            for _ in range(N_SUBSTEPS):
+                mujoco.mj_step(self._model, self._data)
+                if self.goal_state is not None and self.success(self.get_state(), self.goal_state):
+                    return True
         return False
 
     def success(self, state, goal_state) -> bool:

@@ -2,6 +2,7 @@
 
 The dynamics reproduce the image benchmark step for step (float32, SPEC §1). A light MuJoCo scene
 mirrors the agent as a mocap cylinder so that a range sensor has something to see; it never steps.
+Actions are clipped to [-1, 1]; a start outside the arena or inside the wall is refused.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ RADIUS = 7.0
 WALL_X, WALL_HALF = 112.0, 5.0
 DOOR_Y, DOOR_HALF, DOOR_MARGIN = 49.0, 14.0, 1.75
 BORDER_LO, BORDER_HI = np.float32(14.0 + RADIUS), np.float32(210.0 - RADIUS)
+FLOOR_LO, FLOOR_HI = 14.0, 210.0  # the border walls' inner faces: where an agent's centre can be
 SUCCESS_PX = 16.0
 WALL_HEIGHT, AGENT_HEIGHT = 0.20, 0.12
 
@@ -64,6 +66,11 @@ def _mirror_xml() -> str:
 
 class TwoRoom(Scene):
     """Two-Room with the benchmark's dynamics; ``state`` = agent xy (px), goal = target xy (px).
+
+    ``step`` clips the action to [-1, 1], as the benchmark does. ``set_state`` refuses an agent
+    whose centre lies outside the arena (beyond the border walls' inner faces at 14 and 210 px) or
+    that overlaps the central wall outside the door; goals are not held to this, since the
+    benchmark draws them anywhere in [14, 209]², the wall included.
 
     Examples:
         >>> scene = TwoRoom()
@@ -115,14 +122,32 @@ class TwoRoom(Scene):
         goal = rng.uniform(14.0, 209.0, size=2).astype(np.float32)
         return start.astype(np.float64), goal.astype(np.float64)
 
+    def check_physical(self, state) -> None:
+        """Refuse an agent outside the arena or inside the central wall.
+
+        Neither can occur: the benchmark draws starts in [14, 209]² clear of the wall, and a step
+        never leaves [21, 203]² nor ends inside the wall (a blocked move snaps back out of it).
+        """
+        xy = np.asarray(state, np.float64).astype(np.float32)  # the precision the dynamics hold it in
+        if np.any((xy < FLOOR_LO) | (xy > FLOOR_HI)):
+            raise ValueError(f"tworoom: state {np.asarray(state).tolist()} is outside the arena: the "
+                             f"agent's centre must lie in [{FLOOR_LO:g}, {FLOOR_HI:g}] px on both axes")
+        if self.in_wall(xy):
+            band = (DOOR_Y - DOOR_HALF - DOOR_MARGIN, DOOR_Y + DOOR_HALF + DOOR_MARGIN)
+            raise ValueError(f"tworoom: state {np.asarray(state).tolist()} puts the agent (radius "
+                             f"{RADIUS:g} px) inside the central wall at x = {WALL_X:g} ± {WALL_HALF:g} px, "
+                             f"outside the door (y in [{band[0]:g}, {band[1]:g}] px)")
+
     def set_state(self, state) -> None:
-        self._pos = self.check_state(state).astype(np.float32)
+        s = self.check_state(state)
+        self.check_physical(s)
+        self._pos = s.astype(np.float32)
 
     def get_state(self) -> np.ndarray:
         return self._pos.astype(np.float64)
 
     def step(self, action) -> bool:
-        a = np.clip(self.check_action(action), -1.0, 1.0).astype(np.float32)
+        a = self.clip_action(action).astype(np.float32)
         new = self._pos + a * SPEED
         if self.in_wall(new):
             # A blocked move snaps to the side the agent came from and keeps the proposed y.

@@ -129,3 +129,45 @@ def test_bad_inputs_name_the_problem():
         env.reset(bad, set_state=True)
     with pytest.raises(KeyError, match="goal_state"):
         env.reset(TensorDict({"state": torch.zeros(2, dtype=torch.float64)}, []), set_state=True)
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_actions_beyond_the_spec_act_as_clipped(name, cube_env, rng):
+    # One rule for every scene: the spec's bounds hold, whatever the benchmark did beyond them.
+    env = _env(name, cube_env)
+    start, goal = env.scene.sample_task(rng)
+    inside = torch.from_numpy(rng.uniform(-1.0, 1.0, env.action_spec.shape).astype(np.float32))
+    inside[:2] = torch.tensor([1.0, -1.0])
+    beyond = inside.clone()
+    beyond[:2] = torch.tensor([1000.0, -7.0])
+
+    task = TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)}, [])
+
+    def after(action):
+        td = env.reset(task.clone(), set_state=True)
+        return env.step(td.set("action", action))["next", "state"]
+
+    assert torch.equal(after(beyond), after(inside))
+
+
+def test_reset_refuses_a_start_that_cannot_exist(cube_env):
+    env = make_env("tworoom")
+    inside_wall = TensorDict({"state": torch.tensor([112.0, 150.0], dtype=torch.float64),
+                              "goal_state": torch.tensor([60.0, 100.0], dtype=torch.float64)}, [])
+    with pytest.raises(ValueError, match="inside the central wall"):
+        env.reset(inside_wall, set_state=True)
+    start, goal = cube_env.scene.sample_task(np.random.default_rng(0))
+    fast = start.copy()
+    fast[21:] = 1e11
+    task = TensorDict({"state": torch.from_numpy(fast), "goal_state": torch.from_numpy(goal)}, [])
+    with pytest.raises(ValueError, match="beyond MuJoCo's limit"):
+        cube_env.reset(task, set_state=True)
+
+
+def test_a_diverging_step_raises_instead_of_resetting():
+    env = make_env("reacher")
+    task = TensorDict({"state": torch.tensor([0.0, 0.0, 1e6, 0.0], dtype=torch.float64),
+                       "goal_state": torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64)}, [])
+    td = env.reset(task, set_state=True)
+    with pytest.raises(ValueError, match="diverged during the step"):
+        env.step(td.set("action", torch.zeros(2)))

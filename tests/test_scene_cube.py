@@ -152,6 +152,48 @@ def test_bad_inputs(scene, task, bad, word):
         scene.pose(start[:40])
 
 
+def test_out_of_range_actions_act_as_clipped(scene, task):
+    # ogbench itself takes y = 1000 as a 50 m move cut at its workspace bound; every scene clips instead.
+    start, goal = task
+
+    def after(action):
+        scene.reset_to(start, goal)
+        scene.step(np.array(action))
+        return scene.get_state()
+
+    assert np.array_equal(after([0.0, 1000.0, -7.0, 3.0, 2.0]), after([0.0, 1.0, -1.0, 1.0, 1.0]))
+
+
+@pytest.mark.parametrize("where, value, reason", [
+    (slice(17, 21), 0.0, r"orientation qpos\[17:21\] .* norm 0; it must be a unit"),
+    (slice(17, 21), (2.0, 0.0, 0.0, 0.0), "norm 2; it must be a unit quaternion"),
+    (16, -0.5, r"centre qpos\[14:17\] .* is below the floor"),
+    (21, 1e11, r"qvel\[0\] = 1e\+11 is beyond MuJoCo's limit"),
+    (slice(21, 41), 1e6, "forward dynamics give qacc.* beyond MuJoCo's limit"),
+])
+def test_states_that_cannot_exist_are_refused(scene, task, where, value, reason):
+    start, goal = task
+    scene.reset_to(start, goal)
+    bad = start.copy()
+    bad[where] = value
+    with pytest.raises(ValueError, match=reason):
+        scene.reset_to(bad, goal)
+    assert np.array_equal(scene.get_state(), start)  # the refusal left the physics alone
+
+
+def test_a_step_that_diverges_raises_instead_of_resetting(scene, task):
+    # Accepted (the first forward pass is finite), but within the step's 25 substeps MuJoCo meets a
+    # huge acceleration, resets the scene to the model's initial state and would carry on from there.
+    start, goal = task
+    fast = start.copy()
+    fast[21] = 1e3  # the shoulder at 1000 rad/s
+    scene.reset_to(fast, goal)
+    with pytest.raises(ValueError, match="diverged during the step .* in qacc"):
+        scene.step(np.zeros(5))
+    scene.reset_to(start, goal)
+    scene.step(np.zeros(5))  # a valid state steps as before
+
+
 def test_render(scene, task):
     img = scene.render(task[0])
     assert img is None or (img.shape[2] == 3 and img.dtype == np.uint8)

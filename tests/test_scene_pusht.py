@@ -88,10 +88,27 @@ def test_agent_follows_pd_law(scene):
     assert np.array_equal(scene.get_state()[2:5], FAR[2:5])  # the T was not touched
 
 
-def test_actions_are_not_clipped(scene):
-    scene.set_state(np.array(FAR))
-    scene.step(np.array([2.0, 0.0]))
-    np.testing.assert_allclose(scene.get_state()[0] - FAR[0], 2 * 29.5671786, atol=1e-5)
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_out_of_range_actions_act_as_clipped(scene, dtype):
+    # The benchmark would throw the pusher 30,000 px for an action of 1000; every scene clips instead.
+    def after(action):
+        scene.set_state(np.array(FAR))
+        scene.step(np.array(action, dtype))
+        return scene.get_state()
+
+    assert np.array_equal(after([1000.0, -3.0]), after([1.0, -1.0]))
+    assert np.array_equal(after([2.0, 0.5]), after([1.0, 0.5]))
+    assert after([1000.0, 0.0])[0] - FAR[0] == pytest.approx(29.5671786, abs=1e-5)
+
+
+def test_every_finite_state_is_accepted(scene):
+    # None is impossible: the kinematic pusher passes through walls and can push the T through them,
+    # and the benchmark's own starts put the T over a wall.
+    outside = np.array([-300.0, 900.0, 700.0, -50.0, 10.0, 5e3, -5e3])
+    scene.set_state(outside)
+    assert np.array_equal(scene.get_state()[[0, 1, 2, 3, 5, 6]], outside[[0, 1, 2, 3, 5, 6]])
+    scene.step(np.zeros(2))
+    assert np.all(np.isfinite(scene.get_state()))
 
 
 def test_pushing_moves_and_turns_the_t(scene):

@@ -156,6 +156,32 @@ def test_action_is_clipped(scene):
     np.testing.assert_array_equal(scene.get_state(), big)
 
 
+@pytest.mark.parametrize("state, reason", [
+    ([1e11, 0.0, 0.0, 0.0], r"qpos\[0\] = 1e\+11 is beyond MuJoCo's limit"),
+    ([0.0, 0.0, 0.0, -2e10], r"qvel\[1\] = -2e\+10 is beyond MuJoCo's limit"),
+    ([0.0, 0.0, 1e9, 0.0], r"forward dynamics give qacc\[0\] = .* beyond MuJoCo's limit"),
+])
+def test_states_mujoco_would_reset_are_refused(scene, state, reason):
+    kept = np.array([0.2, -0.3, 0.1, 0.4])
+    scene.set_state(kept)
+    with pytest.raises(ValueError, match=reason):
+        scene.set_state(np.array(state))
+    np.testing.assert_array_equal(scene.get_state(), kept)  # the refusal left the physics alone
+
+
+def test_a_step_that_diverges_raises_instead_of_resetting(scene):
+    # Accepted (the first forward pass is finite), but the first substep's velocity makes the second
+    # one's acceleration huge, on which MuJoCo would reset the arm to rest at zero and carry on.
+    scene.reset_to(np.array([0.0, 0.0, 1e6, 0.0]), np.array([1.0, 1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="diverged during the step .* in qacc"):
+        scene.step(np.zeros(2))
+    scene.reset_to(np.array([0.0, 0.0, 1e6, 0.0]), np.array([1.0, 1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="diverged"):  # and again: a repeat is not missed
+        scene.step(np.zeros(2))
+    scene.reset_to(np.zeros(4), np.array([1.0, 1.0, 0.0, 0.0]))
+    assert scene.step(np.array([1.0, 0.0])) is False  # a valid state steps as before
+
+
 def test_success_after_first_substep_counts(scene):
     start = np.array([0.0, 0.3, 10.0, 0.0])  # ~0.2 rad per substep: leaves the 0.05 band at once
     d = mujoco.MjData(scene.model)

@@ -27,6 +27,15 @@ class PointCloudEnv(EnvBase):
     Start from a recorded configuration with ``env.reset(td, set_state=True)`` where ``td`` holds
     ``state`` and ``goal_state`` (TorchRL's set-state convention).
 
+    Input rules, the same for every scene: an action outside the spec's [-1, 1] is clipped to it
+    before it reaches the dynamics, so in-range actions step exactly as the benchmark does and an
+    out-of-range one acts as the nearest in-range action. A start ``state`` the scene cannot be in
+    (Two-Room: outside the arena or inside the wall; Cube: a non-unit cube quaternion or a cube
+    below the floor; Reacher and Cube: a value MuJoCo cannot integrate) is refused by ``reset`` with
+    a ``ValueError`` naming the reason, and a step during which MuJoCo's simulation diverges raises
+    ``ValueError`` rather than going on from the state MuJoCo resets to. Goal states are checked for
+    shape and finite values only.
+
     Args:
         scene: the simulator.
         sensor: the range sensor; by default the scene's mount at 100×100.
