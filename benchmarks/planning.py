@@ -2,8 +2,9 @@
 
 The paper-size predictor (random weights, with random AdaLN conditioning: an untrained predictor
 ignores its actions, which would make every plan cost the same) and the CPU-size Cube model this
-project ships; batches of 1 and 8 environments; a history of 1 latent (an episode's first solve)
-and of 3 (every later one). Medians over repeats in one run, and the terminal cost (under fp32) of
+project ships (a CPU-size one with random weights where the shipped card no longer loads);
+batches of 1 and 8 environments; a history of 1 latent (an episode's first solve) and of 3 (every
+later one). Medians over repeats in one run, and the terminal cost (under fp32) of
 our default bf16 plan against the fp32 plan of the same seed.
 
     python benchmarks/planning.py [--repeats 3] [--iterations 30]
@@ -12,25 +13,36 @@ our default bf16 plan against the fp32 plan of the same seed.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import torch
 
 from timing import median_seconds
-from torchrl_pcjepa.models import PointJEPA, load_world_model, preset
+from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model, preset
 from torchrl_pcjepa.planning import CEMConfig, LatentEnv, make_planner
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "cube-point-lewm-cpu.json"
 
 
-def _models():
-    jepa = PointJEPA(preset("paper", "cube", action_size=5)).eval()
+def _random(size: str) -> LatentEnv:
+    jepa = PointJEPA(preset(size, "cube", action_size=5)).eval()
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for blk in jepa.predictor.blocks:
             blk.ada[1].weight.copy_(torch.randn(blk.ada[1].weight.shape, generator=g) * 0.02)
-    yield "paper (random)", LatentEnv(jepa, torch.zeros(5), torch.ones(5))
-    wm = load_world_model(SHIPPED)
+    return LatentEnv(jepa, torch.zeros(5), torch.ones(5))
+
+
+def _models():
+    yield "paper (random)", _random("paper")
+    try:
+        wm = load_world_model(SHIPPED)
+    except CheckpointError as err:
+        print(f"the shipped model does not load ({err}); timing a CPU-size one with random weights",
+              file=sys.stderr)
+        yield "cpu (random)", _random("cpu")
+        return
     yield "cpu (shipped Cube)", LatentEnv(wm.model, wm.action_mean, wm.action_std)
 
 
@@ -61,13 +73,14 @@ def main() -> None:
             for history in (1, 3):
                 td = _states(env, batch, history)
                 ours = make_planner("ours", env, cfg, seed=0)
-                stock = make_planner("torchrl-cem", env, cfg, seed=0)
+                torch.manual_seed(0)  # TorchRL's planner draws from the global generator
+                stock = make_planner("torchrl-cem", env, cfg)
                 t_ours = median_seconds(lambda: ours(td.clone()), args.repeats)
                 t_stock = median_seconds(lambda: stock(td.clone()), args.repeats)
                 fp32 = make_planner("ours", env, fp32_cfg, seed=0)
                 tdb = td.unsqueeze(0) if batch == 1 else td
-                plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(batch, 1, 5, -1)
-                plan32 = fp32(td.clone())["plan"].reshape(batch, 1, 5, -1)
+                plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(batch, 1, cfg.horizon, -1)
+                plan32 = fp32(td.clone())["plan"].reshape(batch, 1, cfg.horizon, -1)
                 c16 = fp32.terminal_cost(tdb, plan16).mean()
                 c32 = fp32.terminal_cost(tdb, plan32).mean()
                 print(f"| {name} | {batch} | {history} | {t_ours:.2f} | {t_stock:.2f} "

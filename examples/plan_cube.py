@@ -59,23 +59,19 @@ def main() -> None:
     wm = load_world_model(args.ckpt, env=env)
     latent = LatentEnv(wm.model, wm.action_mean, wm.action_std)
     planner = make_planner("ours", latent, CEMConfig(iterations=args.iterations), seed=args.seed)
-    policy = LatentMPC(planner, wm.action_mean, wm.action_std)
-    menv = mpc_env(env, wm.model)
+    policy = LatentMPC(planner)
+    menv = mpc_env(env, policy)
+    blocks = 50 // policy.frameskip  # the protocol's budget of 50 env steps
     oracle, rng = make_policy("cube"), np.random.default_rng(args.seed)
     successes, frames = [], []
     for ep in range(args.episodes):
         start, goal = protocol_task(env.scene, oracle, rng)
-        policy.reset()
         td = menv.reset(TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)},
                                    []), set_state=True)
         start_cube, goal_cube = start[14:17], goal[14:17]
-        clouds, ok = [td["point_cloud"]], False
-        for _ in range(10):  # 10 blocks of 5 actions = the 50-step budget
-            td = menv.step(policy(td))["next"]
-            clouds.append(td["point_cloud"])
-            if td["terminated"].item():
-                ok = True
-                break
+        rollout = menv.rollout(blocks, policy, tensordict=td, auto_reset=False)  # stops at success
+        clouds = [td["point_cloud"], *rollout["next", "point_cloud"]]
+        ok = bool(rollout["next", "terminated"].any())
         dist = np.linalg.norm(env.scene.get_state()[14:17] - goal_cube)
         successes.append(ok)
         print(f"episode {ep}: {'success' if ok else 'no success'}; cube {np.linalg.norm(start_cube - goal_cube):.3f} m "

@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import load_world_model
@@ -29,15 +30,14 @@ def main() -> None:
     env = make_env("cube", seed=0)
     wm = load_world_model(args.ckpt, env=env)
     latent = LatentEnv(wm.model, wm.action_mean, wm.action_std)
-    menv = mpc_env(env, wm.model)
     for kind in PLANNERS:
-        planner = make_planner(kind, latent, CEMConfig(iterations=args.iterations), seed=0)
-        policy = LatentMPC(planner, wm.action_mean, wm.action_std)
+        torch.manual_seed(0)  # TorchRL's planners draw from the global generator; ours is seeded 0
+        policy = LatentMPC(make_planner(kind, latent, CEMConfig(iterations=args.iterations)))
+        menv = mpc_env(env, policy)
         env.set_seed(0)
         td = menv.reset()
         goal = env.scene.goal_state[14:17]
-        for _ in range(args.blocks):
-            td = menv.step(policy(td))["next"]
+        menv.rollout(args.blocks, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
         dist = np.linalg.norm(env.scene.get_state()[14:17] - goal)
         print(f"{kind:12s} {len(policy.solve_times)} solves, median {np.median(policy.solve_times):.2f} s; "
               f"cube {dist:.3f} m from its target")

@@ -44,6 +44,31 @@ def test_mpc_protocol_runs_with_a_checkpoint(ds, tmp_path):
     assert s["episodes"] == 1 and s["solve_seconds_mean"] > 0
 
 
+def test_an_mpc_episode_depends_only_on_its_seed(ds):
+    import torch
+
+    from torchrl_pcjepa import make_env
+    from torchrl_pcjepa.evaluate import mpc_policy, play_episode
+
+    cfg = EvalConfig()
+    torch.manual_seed(0)
+    model = PointJEPA(tiny_config("reacher")).eval()
+    env, policy = mpc_policy(make_env("reacher", max_episode_steps=10 * cfg.budget), model,
+                             torch.tensor(ds.meta.action_mean), torch.tensor(ds.meta.action_std), cfg)
+    (s, g), (s2, g2) = start_goal_pairs(ds, 0, 2)
+    states = ds.frames["state"].numpy()
+
+    def episode(start, goal, seed):
+        ok, times = play_episode(env, policy, cfg, states[start], states[goal], seed)
+        return ok, times, env.base_env.scene.get_state().copy()
+
+    first = episode(s, g, 7)
+    episode(s2, g2, 3)  # another episode in between, as in an evaluation worker
+    again = episode(s, g, 7)
+    assert first[0] == again[0] and np.array_equal(first[2], again[2])
+    assert len(first[1]) == len(again[1]) and 1 <= len(first[1]) <= cfg.budget // 25  # a solve per 5 blocks
+
+
 def test_bad_protocols_are_named(ds, tmp_path):
     card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("tworoom")).eval(), [0, 0], [1, 1])
     with pytest.raises(ValueError, match="trained on scene 'tworoom', the dataset is 'reacher'"):

@@ -75,12 +75,10 @@ _WORKER: dict = {}
 
 def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig):
     """The real env wrapped for latent MPC and the policy that plans on it, for an in-memory model."""
-    from torchrl_pcjepa.planning.latent_env import LatentEnv
-    from torchrl_pcjepa.planning.mpc import LatentMPC, make_planner, mpc_env
+    from torchrl_pcjepa.planning import LatentEnv, LatentMPC, make_planner, mpc_env
 
-    latent = LatentEnv(model, action_mean, action_std)
-    policy = LatentMPC(make_planner(cfg.planner, latent), action_mean, action_std, cfg.receding)
-    return mpc_env(env, model), policy
+    policy = LatentMPC(make_planner(cfg.planner, LatentEnv(model, action_mean, action_std)), cfg.receding)
+    return mpc_env(env, policy), policy
 
 
 def _setup(ckpt, scene: str, cfg: EvalConfig):
@@ -113,14 +111,15 @@ def play_episode(env, policy, cfg: EvalConfig, start: np.ndarray, goal: np.ndarr
             if td["terminated"].item():
                 return True, []
         return False, []
-    policy.reset(seed)
+    if cfg.budget % policy.frameskip:
+        raise ValueError(f"the budget of {cfg.budget} env steps is not a whole number of the model's "
+                         f"{policy.frameskip}-step blocks")
+    policy.set_seed(seed)
     policy.solve_times = []
     td = env.reset(td, set_state=True)
-    for _ in range(cfg.budget // 5):
-        td = env.step(policy(td))["next"]
-        if td["terminated"].any().item():
-            return True, policy.solve_times
-    return False, policy.solve_times
+    rollout = env.rollout(cfg.budget // policy.frameskip, policy, tensordict=td, auto_reset=False,
+                          break_when_any_done=True)
+    return bool(rollout["next", "terminated"].any()), policy.solve_times
 
 
 def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,

@@ -2,12 +2,15 @@
 
     z_t   = projector(encoder(o_t))                              latents, never decoded
     ẑ_t+1 = pred_proj(predictor(z_≤t, embed(a_≤t)))              causal, context of 3
+    cost  = Σ_D (ẑ_t+H − z_goal)²                                what planning minimises
     loss  = MSE(ẑ, z) + 0.09·SIGReg(z)                          Point-LeWM
     loss  = MSE(ẑ, z) + 10·MSE(decoder(z_t+5 − z_t), a_t:t+5)   Point-Delta-JEPA
 
-Actions are blocks of the 5 raw actions of one model step, z-scored with the dataset's statistics.
-The encoder and predictor are exposed as ``TensorDictModule``s over named keys so that users can
-rewire them (``encoder_module``, ``predictor_module``).
+Actions are blocks of the ``cfg.predictor.frameskip`` raw actions of one model step (5 in the
+paper), z-scored with the dataset's statistics; the context (3 latents for Point-LeWM, 5 for
+Point-Delta-JEPA) is ``cfg.predictor.context``. The encoder and predictor are exposed as
+``TensorDictModule``s over named keys so that users can rewire them (``encoder_module``,
+``predictor_module``); the planners use them and :meth:`PointJEPA.plan_cost`.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from torchrl_pcjepa.models.encoder import PointEncoder
 from torchrl_pcjepa.models.objectives import ActionDecoder, sigreg
 from torchrl_pcjepa.models.predictor import ActionEmbedder, Predictor, Projector
 
-__all__ = ["PointJEPA", "Encode", "PredictNext"]
+__all__ = ["PointJEPA", "Encode", "PredictNext", "history_groups"]
 
 
 class PointJEPA(nn.Module):
@@ -61,20 +64,26 @@ class PointJEPA(nn.Module):
         z = self.projector(self.encoder(clouds.reshape(-1, *clouds.shape[-2:])))
         return z.reshape(*lead, -1)
 
-    def _predictor_out(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        if actions.shape[-1] != self.cfg.predictor.action_dim:
-            raise ValueError(f"action blocks must have {self.cfg.predictor.action_dim} values "
-                             f"(5 × the scene's action size), got {actions.shape[-1]}")
-        return self.predictor(latents, self.action_embed(actions))
+    def goal_cost(self, latents: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """``Σ_D (z − z_g)²``: how far latents ``(..., D)`` are from the goal latent; what planning minimises."""
+        return (latents - goal).square().sum(-1)
+
+    def embed_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Action blocks ``(..., T, A)`` → the predictor's per-frame conditions ``(..., T, W)``."""
+        p = self.cfg.predictor
+        if actions.shape[-1] != p.action_dim:
+            raise ValueError(f"action blocks must have {p.action_dim} values ({p.frameskip} × the scene's "
+                             f"action size), got {actions.shape[-1]}")
+        return self.action_embed(actions)
 
     def predict(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Next latents for every position of a ``(B, T ≤ context, D)`` history and its action blocks."""
-        return self.pred_proj(self._predictor_out(latents, actions))
+        return self.pred_proj(self.predictor(latents, self.embed_actions(actions)))
 
     def predict_last(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The latent after the last frame only, ``(B, D)``: planning needs no other, and in eval mode
         the projector treats positions independently."""
-        return self.pred_proj(self._predictor_out(latents, actions)[:, -1])
+        return self.pred_proj(self.predictor(latents, self.embed_actions(actions))[:, -1])
 
     def rollout(self, latents: torch.Tensor, actions: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
         """Autoregressive latents after each planned block: ``(B, H, D)``.
@@ -98,47 +107,41 @@ class PointJEPA(nn.Module):
 
         ``latents (B, T, D)`` and ``actions (B, T − 1, A)`` are each history, ``plans (B, S, H, A)``
         its candidates. Equal to :meth:`rollout` on the histories repeated ``S`` times, with less
-        work: the positions that hold only history are computed once per history, not per
-        candidate; while the window grows, the keys and values of earlier positions are reused
-        (their time slots have not moved); each block's action conditioning is computed once per
-        block of actions; and the last transformer block runs for the newest position only.
+        work (:meth:`Predictor.rollout` computes what the candidates share once).
         """
         b, s, horizon, _ = plans.shape
-        ctx, pred = self.context, self.predictor
         if actions.shape[1] != latents.shape[1] - 1:
             raise ValueError(f"a history of {latents.shape[1]} latents needs {latents.shape[1] - 1} "
                              f"action blocks, got {actions.shape[1]}")
-        n = min(latents.shape[1], ctx)  # the window never looks further back than the context
+        n = min(latents.shape[1], self.context)  # the window never looks further back than the context
         latents, actions = latents[:, latents.shape[1] - n:], actions[:, actions.shape[1] - n + 1:]
+        past = self.embed_actions(actions) if n > 1 else None
+        out = self.predictor.rollout(latents, past, self.embed_actions(plans.reshape(b * s, horizon, -1)),
+                                     self.pred_proj)
+        return out.reshape(b, s, horizon, -1)
 
-        def mods(blocks):  # each transformer block's AdaLN terms of these action blocks
-            cond = self.action_embed(blocks)
-            return [blk.ada(cond) for blk in pred.blocks]
+    def plan_cost(self, latent_history: torch.Tensor, action_history: torch.Tensor,
+                  history_len: torch.Tensor, plans: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The terminal :meth:`goal_cost` of candidate plans ``(B, S, H, A)``: ``(B, S)``, float32.
 
-        past_mods = mods(actions) if n > 1 else None
-        plan_mods = mods(plans.reshape(b * s, horizon, -1))
-        latest = latents[:, -1].repeat_interleave(s, 0)
-        out, cache, start = [], None, -1
-        for h in range(horizon):
-            end = n + h  # frames 0 … end − 1 exist: n of history, then h predicted
-            first = max(0, end - ctx)
-            if first != start:  # the window slid (or this is the first step): recompute it whole
-                cache, start, todo = None, first, range(first, end)
-            else:  # it grew: only the newest frame is new
-                todo = range(end - 1, end)
-            shared = [j for j in todo if j < n - 1]  # history frames with executed actions
-            if shared:
-                lo, hi = shared[0], shared[-1] + 1
-                x = latents[:, lo:hi] + pred.time[:, lo - first:hi - first]
-                _, cache = pred.extend(x, [m[:, lo:hi] for m in past_mods])
-                cache = [(k.repeat_interleave(s, 0), v.repeat_interleave(s, 0)) for k, v in cache]
-            own = [j for j in todo if j >= n - 1]  # frames paired with a planned block
-            frames = torch.stack([latest if j == n - 1 else out[j - n] for j in own], 1)
-            x = frames + pred.time[:, own[0] - first:own[-1] + 1 - first]
-            y, cache = pred.extend(x, [m[:, own[0] - n + 1:own[-1] - n + 2] for m in plan_mods],
-                                   cache, last_only=True)
-            out.append(self.pred_proj(y[:, -1]))
-        return torch.stack(out, 1).reshape(b, s, horizon, -1)
+        Each history is a context window ``latent_history (B, ℓ, D)`` whose first ``history_len (B, 1)``
+        rows hold latents, ``action_history (B, ℓ, A)`` the blocks executed after each of them;
+        ``goal (B, D)`` the goal latents. Histories of different lengths are rolled out apart. The
+        rollout runs in the model's dtype (a bfloat16 copy plans faster on CPUs), the cost in float32.
+        """
+        dtype = self.predictor.time.dtype
+
+        def cost(n, z, a, p, g):
+            final = self.rollout_candidates(z[:, :n].to(dtype), a[:, :n - 1].to(dtype), p.to(dtype))[:, :, -1]
+            return self.goal_cost(final.float(), g[:, None])
+
+        groups = list(history_groups(history_len, self.context))
+        if groups[0][1] is None:
+            return cost(groups[0][0], latent_history, action_history, plans, goal)
+        out = torch.empty(plans.shape[:2], device=plans.device)
+        for n, rows in groups:
+            out[rows] = cost(n, latent_history[rows], action_history[rows], plans[rows], goal[rows])
+        return out
 
     def forward(self, batch: TensorDict) -> dict[str, torch.Tensor]:
         """The training losses of a batch of windows (what DDP wraps); see :meth:`loss`."""
@@ -162,14 +165,42 @@ class PointJEPA(nn.Module):
         out["latents"] = z.detach()
         return out
 
-    def encoder_module(self) -> TensorDictModule:
-        """``point_cloud → latent`` as a ``TensorDictModule``."""
-        return TensorDictModule(Encode(self), in_keys=["point_cloud"], out_keys=["latent"])
+    def encoder_module(self, in_key: str = "point_cloud", out_key: str = "latent") -> TensorDictModule:
+        """``point_cloud → latent`` as a ``TensorDictModule`` (keys renamable, e.g. for a goal cloud)."""
+        return TensorDictModule(Encode(self), in_keys=[in_key], out_keys=[out_key])
 
     def predictor_module(self) -> TensorDictModule:
-        """``(latent_history, action_history) → next_latent`` as a ``TensorDictModule``."""
-        return TensorDictModule(PredictNext(self), in_keys=["latent_history", "action_history"],
+        """``(latent_history, action_history, history_len) → next_latent`` as a ``TensorDictModule``.
+
+        Reads context windows as :class:`~torchrl_pcjepa.planning.LatentEnv` carries them: the first
+        ``history_len`` rows of each window are latents, and the action row of the newest one is the
+        block to predict from.
+
+        Examples:
+            >>> from tensordict import TensorDict
+            >>> from torchrl_pcjepa.models.config import preset
+            >>> jepa = PointJEPA(preset("cpu", "tworoom")).eval()
+            >>> td = TensorDict({"latent_history": torch.randn(2, 3, 96), "action_history": torch.randn(2, 3, 10),
+            ...                  "history_len": torch.tensor([[1], [3]])}, [2])
+            >>> jepa.predictor_module()(td)["next_latent"].shape
+            torch.Size([2, 96])
+        """
+        return TensorDictModule(PredictNext(self), in_keys=["latent_history", "action_history", "history_len"],
                                 out_keys=["next_latent"])
+
+
+def history_groups(history_len: torch.Tensor, context: int):
+    """``(n, rows)`` for each history length ``n`` in a batch of windows, ``rows`` the indices of the
+    windows of that length, or ``None`` when every window has it (nothing to gather)."""
+    n = history_len.reshape(-1)
+    lengths = n.unique().tolist()
+    if lengths[0] < 1 or lengths[-1] > context:
+        raise ValueError(f"history_len must be in [1, {context}], got {lengths}")
+    if len(lengths) == 1:
+        yield lengths[0], None
+        return
+    for k in lengths:
+        yield k, (n == k).nonzero().squeeze(-1)
 
 
 class Encode(nn.Module):
@@ -184,14 +215,21 @@ class Encode(nn.Module):
 
 
 class PredictNext(nn.Module):
-    """The latent after the last frame of a history ``(…, T, D)`` with its blocks ``(…, T, A)``."""
+    """The latent after the newest frame of context windows ``(…, ℓ, D)`` of ``history_len`` frames."""
 
     def __init__(self, jepa: PointJEPA) -> None:
         super().__init__()
         self.jepa = jepa
 
-    def forward(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def forward(self, latents: torch.Tensor, actions: torch.Tensor, history_len: torch.Tensor) -> torch.Tensor:
         lead = latents.shape[:-2]
         z = latents.reshape(-1, *latents.shape[-2:])
         a = actions.reshape(-1, *actions.shape[-2:])
-        return self.jepa.predict_last(z, a).reshape(*lead, -1)
+        groups = list(history_groups(history_len, self.jepa.context))
+        if groups[0][1] is None:
+            n = groups[0][0]
+            return self.jepa.predict_last(z[:, :n], a[:, :n]).reshape(*lead, -1)
+        out = z.new_empty(z.shape[0], z.shape[-1])
+        for n, rows in groups:
+            out[rows] = self.jepa.predict_last(z[rows, :n], a[rows, :n])
+        return out.reshape(*lead, -1)

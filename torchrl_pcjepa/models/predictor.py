@@ -155,3 +155,50 @@ class Predictor(nn.Module):
                                last_only and i == len(self.blocks) - 1)
             out.append(kv)
         return self.norm(x), out
+
+    def rollout(self, latents: torch.Tensor, past: torch.Tensor | None, plans: torch.Tensor,
+                project) -> torch.Tensor:
+        """Autoregressive rollouts of ``S`` candidate futures of each history: ``(B·S, H, W)``.
+
+        ``latents (B, n, W)`` is a history of ``n ≤ context`` frames, ``past (B, n − 1, W)`` the
+        embeddings of the action blocks executed between them (``None`` when ``n = 1``), ``plans
+        (B·S, H, W)`` the embeddings of each candidate's blocks (a history's candidates adjacent),
+        and ``project`` turns an output into the next frame (the JEPA's prediction projector). At
+        every step the window holds the last ``context`` frames, as in :meth:`forward`, and the
+        result equals :meth:`forward` on it; what candidates share is computed once:
+
+        - frames that hold only history are computed once per history, not per candidate;
+        - while the window grows, the keys and values of earlier frames are reused (their time
+          slots have not moved); once it slides, every slot changes and it is recomputed;
+        - each block's AdaLN terms are computed once per action block;
+        - the last transformer block runs for the newest frame only.
+        """
+        b, n, _ = latents.shape
+        s, horizon = plans.shape[0] // b, plans.shape[1]
+        ctx = self.cfg.context
+        if n > ctx:
+            raise ValueError(f"a history of {n} frames exceeds the predictor's context of {ctx}")
+        past_mods = None if past is None else [blk.ada(past) for blk in self.blocks]
+        plan_mods = [blk.ada(plans) for blk in self.blocks]
+        latest = latents[:, -1].repeat_interleave(s, 0)
+        out, cache, start = [], None, -1
+        for h in range(horizon):
+            end = n + h  # frames 0 … end − 1 exist: n of history, then h predicted
+            first = max(0, end - ctx)
+            if first != start:  # the window slid (or this is the first step): recompute it whole
+                cache, start, todo = None, first, range(first, end)
+            else:  # it grew: only the newest frame is new
+                todo = range(end - 1, end)
+            shared = [j for j in todo if j < n - 1]  # history frames with executed actions
+            if shared:
+                lo, hi = shared[0], shared[-1] + 1
+                x = latents[:, lo:hi] + self.time[:, lo - first:hi - first]
+                _, cache = self.extend(x, [m[:, lo:hi] for m in past_mods])
+                cache = [(k.repeat_interleave(s, 0), v.repeat_interleave(s, 0)) for k, v in cache]
+            own = [j for j in todo if j >= n - 1]  # frames paired with a planned block
+            frames = torch.stack([latest if j == n - 1 else out[j - n] for j in own], 1)
+            x = frames + self.time[:, own[0] - first:own[-1] + 1 - first]
+            y, cache = self.extend(x, [m[:, own[0] - n + 1:own[-1] - n + 2] for m in plan_mods],
+                                   cache, last_only=True)
+            out.append(project(y[:, -1]))
+        return torch.stack(out, 1)

@@ -1,8 +1,8 @@
-"""Latent MPC: the world model as a TorchRL env, planners, goal transforms and the MPC policy."""
+"""Latent MPC: the world model as a TorchRL env, planners, goal and history transforms, the MPC policy."""
 
 from torchrl_pcjepa.planning.cem import CEMConfig, LatentCEM
-from torchrl_pcjepa.planning.latent_env import LATENT_KEYS, LatentEnv
+from torchrl_pcjepa.planning.latent_env import LATENT_KEYS, LatentEnv, block_bounds
 from torchrl_pcjepa.planning.mpc import PLANNERS, GoalCloudToLatent, LatentHistory, LatentMPC, make_planner, mpc_env
 
-__all__ = ["CEMConfig", "LatentCEM", "LATENT_KEYS", "LatentEnv", "PLANNERS", "GoalCloudToLatent",
+__all__ = ["CEMConfig", "LatentCEM", "LATENT_KEYS", "LatentEnv", "block_bounds", "PLANNERS", "GoalCloudToLatent",
            "LatentHistory", "LatentMPC", "make_planner", "mpc_env"]

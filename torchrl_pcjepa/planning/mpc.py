@@ -1,15 +1,21 @@
 """Latent MPC on a real point-cloud env, through TorchRL transforms and a planner module.
 
-    env = TransformedEnv(PointCloudEnv, Compose(
-        MultiAction(reward_aggregation="sum"),   # one outer step = one block of 5 raw actions
-        LatentHistory(wm),                      # the context window of latents and blocks
-        GoalCloudToLatent(wm)))                 # goal_latent from the goal cloud, on reset
-    policy = LatentMPC(planner, wm)             # plans with any MPCPlannerBase on a LatentEnv
+    policy = LatentMPC(planner)                  # any MPCPlannerBase on a LatentEnv
+    env = mpc_env(base_env, policy)              # TransformedEnv(base_env, Compose(
+                                                 #   MultiAction(...),   one outer step = one block
+                                                 #   InitTracker(),      is_init: an episode starts
+                                                 #   LatentHistory(wm),  the context window
+                                                 #   GoalCloudToLatent(wm),      goal_latent, on reset
+                                                 #   policy.make_tensordict_primer()))   the plan
+    rollout = env.rollout(10, policy)            # or a Collector, over SerialEnv / ParallelEnv too
 
-The planner reads only ``latent_history``, ``action_history``, ``history_len`` and ``goal_latent``; it
-never knows which transform wrote the goal latent. A planner that returns its whole ``plan`` (ours)
-is executed for ``receding`` blocks before replanning (SPEC §8: 5 blocks = 25 env steps); TorchRL's
-planners return one block, so they replan every block.
+Everything that changes during an episode (the window, the goal latent, the rest of the plan)
+travels in the tensordict and is reset per environment through TorchRL's ``_reset`` masks; the
+transforms and the policy hold none of it, so batched envs, auto-resets and collectors need no
+special case. The planner reads only ``latent_history``, ``action_history``, ``history_len`` and
+``goal_latent``; it never knows which transform wrote the goal latent. A planner that returns its
+whole ``plan`` (ours) is executed for ``receding`` blocks before replanning (SPEC §8: 5 blocks = 25
+env steps); TorchRL's planners return one block, so they replan every block.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Unbounded
-from torchrl.envs import Compose, MultiAction, TransformedEnv
+from torchrl.envs import Compose, InitTracker, MultiAction, TensorDictPrimer, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.modules import ValueOperator
 from torchrl.modules.planners import CEMPlanner, MPPIPlanner
@@ -28,138 +34,217 @@ from torchrl.objectives.value import TDLambdaEstimator
 
 from torchrl_pcjepa.planning.cem import CEMConfig, LatentCEM
 from torchrl_pcjepa.planning.latent_env import LATENT_KEYS, LatentEnv
+from torchrl_pcjepa.planning.window import WINDOW_KEYS, append, record_action, start
 
 __all__ = ["GoalCloudToLatent", "LatentHistory", "LatentMPC", "make_planner", "mpc_env", "PLANNERS"]
 
 PLANNERS = ("ours", "torchrl-cem", "mppi")
 
 
-def _encode(jepa, cloud: torch.Tensor) -> torch.Tensor:
+def _restarted(tensordict: TensorDictBase, batch_size: torch.Size) -> torch.Tensor | None:
+    """The environments a reset restarts (its ``_reset`` mask), or ``None`` for all of them."""
+    flags = tensordict.get("_reset", None)
+    if flags is None or flags.all():
+        return None
+    return flags.reshape(batch_size)
+
+
+def _encoded(encoder, td: TensorDictBase, rows: torch.Tensor | None) -> torch.Tensor:
+    """``encoder``'s latents of ``td``'s clouds on ``td``'s device, computed on the model's device;
+    rows outside the mask ``rows`` are left zero (the reset merge keeps their old values)."""
+    device = next(encoder.parameters()).device
+    clouds = td.select(*encoder.in_keys)
     with torch.no_grad():
-        return jepa.encode(cloud)
+        if rows is None:
+            return encoder(clouds.to(device))[encoder.out_keys[0]].to(td.device)
+        z = encoder(clouds[rows].to(device))[encoder.out_keys[0]].to(td.device)
+    out = z.new_zeros(*td.batch_size, z.shape[-1])
+    out[rows] = z
+    return out
 
 
 class GoalCloudToLatent(Transform):
-    """Encodes ``goal_point_cloud`` into ``goal_latent`` on reset and keeps it through the episode."""
+    """Writes ``goal_latent``, the encoded ``goal_point_cloud``, on reset, and carries it through the episode.
+
+    Examples:
+        >>> from torchrl_pcjepa import make_env
+        >>> from torchrl_pcjepa.models import PointJEPA, preset
+        >>> env = TransformedEnv(make_env("tworoom"), GoalCloudToLatent(PointJEPA(preset("cpu", "tworoom"))))
+        >>> env.reset()["goal_latent"].shape
+        torch.Size([96])
+    """
 
     def __init__(self, jepa) -> None:
         super().__init__(in_keys=["goal_point_cloud"], out_keys=["goal_latent"])
-        self.jepa = jepa
-        self._goal = None
+        self.encoder = jepa.encoder_module("goal_point_cloud", "goal_latent")
+        self.latent_dim = jepa.cfg.encoder.latent
 
     def _reset(self, tensordict, tensordict_reset):
-        self._goal = _encode(self.jepa, tensordict_reset["goal_point_cloud"])
-        return tensordict_reset.set("goal_latent", self._goal)
+        rows = _restarted(tensordict, tensordict_reset.batch_size)
+        return tensordict_reset.set("goal_latent", _encoded(self.encoder, tensordict_reset, rows))
 
-    def _call(self, next_tensordict):
-        return next_tensordict.set("goal_latent", self._goal)
+    def _step(self, tensordict, next_tensordict):
+        return next_tensordict.set("goal_latent", tensordict["goal_latent"])
 
     def transform_observation_spec(self, spec):
-        spec["goal_latent"] = Unbounded(shape=(*spec.shape, self.jepa.cfg.encoder.latent))
+        spec["goal_latent"] = Unbounded(shape=(*spec.shape, self.latent_dim), device=spec.device)
         return spec
 
 
 class LatentHistory(Transform):
-    """Keeps the last ``context`` latents (one per outer step) and the z-scored blocks between them.
+    """The context window of the episode: one latent per outer step and the z-scored blocks between them.
 
-    Reads the executed block from ``action_block`` (written by :class:`LatentMPC` beside the raw
-    actions it hands to ``MultiAction``).
+    Encodes ``point_cloud`` after every outer step and slides the window (:mod:`~torchrl_pcjepa.planning.window`)
+    with the block just executed, read from ``action_block`` (written by :class:`LatentMPC` beside
+    the raw actions it hands to ``MultiAction``). TorchRL's ``CatFrames`` is not used: it keeps the
+    frames on the transform, not in the tensordict, pads a short history with copies instead of
+    counting it (the predictor's causal window of ``n`` latents differs from a padded one), and
+    would not pair each latent with the block executed after it.
+
+    Examples:
+        >>> from torchrl_pcjepa import make_env
+        >>> from torchrl_pcjepa.models import PointJEPA, preset
+        >>> env = TransformedEnv(make_env("tworoom"), LatentHistory(PointJEPA(preset("cpu", "tworoom"))))
+        >>> td = env.reset()
+        >>> td["latent_history"].shape, td["history_len"].item()
+        (torch.Size([3, 96]), 1)
     """
 
     def __init__(self, jepa) -> None:
-        super().__init__(in_keys=["point_cloud"], out_keys=list(LATENT_KEYS[:3]))
-        self.jepa = jepa
-        self.ctx, self.dim, self.adim = jepa.context, jepa.cfg.encoder.latent, jepa.cfg.predictor.action_dim
+        super().__init__(in_keys=["point_cloud", "action_block"], out_keys=list(WINDOW_KEYS))
+        self.encoder = jepa.encoder_module()
+        self.context, self.latent_dim = jepa.context, jepa.cfg.encoder.latent
+        self.action_dim = jepa.cfg.predictor.action_dim
 
     def _reset(self, tensordict, tensordict_reset):
-        z = _encode(self.jepa, tensordict_reset["point_cloud"])
-        lead = z.shape[:-1]
-        hist = torch.zeros(*lead, self.ctx, self.dim)
-        hist[..., 0, :] = z
-        return tensordict_reset.update({"latent_history": hist,
-                                        "action_history": torch.zeros(*lead, self.ctx, self.adim),
-                                        "history_len": torch.ones(*lead, 1, dtype=torch.int64)})
+        rows = _restarted(tensordict, tensordict_reset.batch_size)
+        z = _encoded(self.encoder, tensordict_reset, rows)
+        return tensordict_reset.update(start(z, self.context, self.action_dim))
 
     def _step(self, tensordict, next_tensordict):
-        z = _encode(self.jepa, next_tensordict["point_cloud"])
-        hist, acts = tensordict["latent_history"].clone(), tensordict["action_history"].clone()
-        n = int(tensordict["history_len"].reshape(-1)[0])
-        acts[..., n - 1, :] = tensordict["action_block"]
-        if n < self.ctx:
-            hist[..., n, :] = z
-            n += 1
-        else:
-            hist = torch.cat([hist[..., 1:, :], z.unsqueeze(-2)], -2)
-            acts = torch.cat([acts[..., 1:, :], torch.zeros_like(acts[..., :1, :])], -2)
-        return next_tensordict.update({"latent_history": hist, "action_history": acts,
-                                       "history_len": torch.full_like(tensordict["history_len"], n)})
+        n = tensordict["history_len"]
+        acts = record_action(tensordict["action_history"], n, tensordict["action_block"])
+        window = append(tensordict["latent_history"], acts, n, _encoded(self.encoder, next_tensordict, None))
+        return next_tensordict.update(dict(zip(WINDOW_KEYS, window)))
 
     def transform_observation_spec(self, spec):
-        spec["latent_history"] = Unbounded(shape=(*spec.shape, self.ctx, self.dim))
-        spec["action_history"] = Unbounded(shape=(*spec.shape, self.ctx, self.adim))
-        spec["history_len"] = Unbounded(shape=(*spec.shape, 1), dtype=torch.int64)
+        spec["latent_history"] = Unbounded(shape=(*spec.shape, self.context, self.latent_dim), device=spec.device)
+        spec["action_history"] = Unbounded(shape=(*spec.shape, self.context, self.action_dim), device=spec.device)
+        spec["history_len"] = Unbounded(shape=(*spec.shape, 1), dtype=torch.int64, device=spec.device)
         return spec
 
 
-def mpc_env(env, jepa) -> TransformedEnv:
-    """The real env with block execution, the latent context window and the goal latent."""
-    return TransformedEnv(env, Compose(MultiAction(reward_aggregation="sum"), LatentHistory(jepa),
-                                       GoalCloudToLatent(jepa)))
-
-
 class LatentMPC(TensorDictModuleBase):
-    """A policy: plans action blocks with ``planner`` and writes the raw actions of the next block.
+    """A receding-horizon policy: plans action blocks with ``planner`` and executes them one outer step at a time.
 
-    Writes ``action`` (5, A) raw actions in [-1, 1] for ``MultiAction`` and ``action_block`` (5·A,)
-    z-scored. Records the seconds of each solve in ``solve_times``.
+    Reads the window and goal (``LATENT_KEYS``), ``is_init`` and the rest of the current plan
+    (``plan``, ``plan_left``); replans, for the environments of a batch that need it, where an
+    episode starts or the plan is used up; writes ``action`` (frameskip, A), the raw actions in
+    [-1, 1] for ``MultiAction``, ``action_block`` (frameskip·A,) z-scored for the window, and the
+    rest of the plan under ``("next", …)``, as TorchRL's recurrent modules write their state.
+    :meth:`make_tensordict_primer` declares that state to the env (``mpc_env`` adds it). Records
+    the seconds of each solve in ``solve_times``.
+
+    Args:
+        planner: an ``MPCPlannerBase`` on a :class:`LatentEnv` (:func:`make_planner`).
+        receding: blocks of a whole plan executed before replanning (SPEC §8: 5).
+
+    Examples:
+        >>> from torchrl_pcjepa import make_env
+        >>> from torchrl_pcjepa.models import PointJEPA, preset
+        >>> jepa = PointJEPA(preset("cpu", "tworoom")).eval()
+        >>> latent = LatentEnv(jepa, torch.zeros(2), torch.ones(2))
+        >>> policy = LatentMPC(make_planner("ours", latent, CEMConfig(samples=8, iterations=1, top_k=2)))
+        >>> rollout = mpc_env(make_env("tworoom"), policy).rollout(3, policy)
+        >>> rollout["action"].shape, len(policy.solve_times)
+        (torch.Size([3, 5, 2]), 1)
     """
 
-    def __init__(self, planner, action_mean: torch.Tensor, action_std: torch.Tensor,
-                 receding: int = 5) -> None:
+    def __init__(self, planner, receding: int = 5) -> None:
         super().__init__()
+        if not isinstance(planner.env, LatentEnv):
+            raise TypeError(f"LatentMPC plans on a LatentEnv, got a planner on {type(planner.env).__name__}")
+        if receding < 1:
+            raise ValueError(f"receding must be >= 1 block, got {receding}")
         self.planner, self.receding = planner, receding
-        self.mean, self.std = action_mean.float(), action_std.float()
-        self.in_keys, self.out_keys = list(LATENT_KEYS), ["action", "action_block"]
+        self.latent_env: LatentEnv = planner.env
+        self.jepa, self.frameskip = self.latent_env.jepa, self.latent_env.frameskip
+        self.horizon = planner.planning_horizon
+        self.in_keys = [*LATENT_KEYS, "is_init", "plan", "plan_left"]
+        self.out_keys = ["action", "action_block", ("next", "plan"), ("next", "plan_left")]
         self.solve_times: list[float] = []
-        self._plan, self._next = None, 0
 
-    def reset(self, seed: int | None = None) -> None:
-        """Start an episode: drop the plan; ``seed`` reseeds a planner that owns its generator."""
-        self._plan, self._next = None, 0
+    def set_seed(self, seed: int) -> None:
+        """Restart a planner that owns its generator (ours); TorchRL's planners draw from torch's
+        global generator, which ``torch.manual_seed`` restarts."""
         if isinstance(self.planner, LatentCEM):
-            self.planner.reset(seed)
+            self.planner.set_seed(seed)
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The policy's state in the env: ``plan`` (H, A) and ``plan_left`` (1,), zero on reset."""
+        a = self.latent_env.action_spec.shape[-1]
+        return TensorDictPrimer(plan=Unbounded(shape=(self.horizon, a)),
+                                plan_left=Unbounded(shape=(1,), dtype=torch.int64), expand_specs=True)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        if self._plan is None or self._next >= min(self.receding, self._plan.shape[-2]):
+        missing = [k for k in ("is_init", "plan", "plan_left") if k not in td.keys()]
+        if missing:
+            raise KeyError(f"LatentMPC reads {missing}, which the env does not carry: run it on "
+                           "mpc_env(env, policy), which adds InitTracker and the policy's primer")
+        flat = td.select(*self.in_keys).reshape(-1)
+        plan, left = flat["plan"].clone(), flat["plan_left"].clone()
+        due = (flat["is_init"] | (left <= 0)).reshape(-1)
+        if due.any():
             t0 = time.perf_counter()
-            out = self.planner(td.select(*LATENT_KEYS).clone())
+            state = flat.select(*LATENT_KEYS)[due].to(self.latent_env.device)
+            with torch.no_grad():
+                out = self.planner(state)
+            new = out.get("plan", None)
+            new = out["action"].unsqueeze(-2) if new is None else new
+            plan[due] = torch.cat([new, new.new_zeros(new.shape[0], self.horizon - new.shape[1], new.shape[2])],
+                                  1).to(plan.device)
+            left[due] = min(self.receding, new.shape[1])
             self.solve_times.append(time.perf_counter() - t0)
-            plan = out.get("plan", None)
-            self._plan = plan if plan is not None else out["action"].unsqueeze(-2)
-            self._next = 0
-        block = self._plan[..., self._next, :]
-        self._next += 1
-        raw = (block.reshape(*block.shape[:-1], 5, -1) * self.std + self.mean).clamp(-1, 1)
-        return td.set("action_block", block).set("action", raw)
+        block = plan[:, 0]
+        shape = td.batch_size
+        td.set("action_block", block.reshape(*shape, -1))
+        td.set("action", self.latent_env.raw_actions(block).reshape(*shape, self.frameskip, -1))
+        rest = torch.cat([plan[:, 1:], torch.zeros_like(plan[:, :1])], 1)
+        td.set(("next", "plan"), rest.reshape(*shape, *rest.shape[1:]))
+        return td.set(("next", "plan_left"), (left - 1).reshape(*shape, 1))
 
 
-def make_planner(kind: str, env: LatentEnv, cfg: CEMConfig | None = None, seed: int = 0,
+def mpc_env(env, policy: LatentMPC) -> TransformedEnv:
+    """The real env (one env or a batch) with everything ``policy`` reads: block execution, episode
+    starts, the latent window, the goal latent and the policy's plan."""
+    jepa = policy.jepa
+    return TransformedEnv(env, Compose(MultiAction(reward_aggregation="sum"), InitTracker(), LatentHistory(jepa),
+                                       GoalCloudToLatent(jepa), policy.make_tensordict_primer()))
+
+
+def make_planner(kind: str, env: LatentEnv, cfg: CEMConfig | None = None, seed: int | None = None,
                  mppi_temperature: float = 0.05):
     """``ours`` (:class:`LatentCEM`), ``torchrl-cem`` (TorchRL's ``CEMPlanner``) or ``mppi``
-    (TorchRL's ``MPPIPlanner`` with the summed latent reward as advantage), on the same settings."""
+    (TorchRL's ``MPPIPlanner`` with the summed latent reward as advantage), on the same settings.
+
+    ``seed`` seeds our planner's own generator (0 if omitted); TorchRL's planners draw from torch's
+    global generator, so seed those with ``torch.manual_seed``.
+    """
     cfg = cfg or CEMConfig()
     if kind == "ours":
-        return LatentCEM(env, cfg, seed=seed)
-    torch.manual_seed(seed)  # TorchRL's planners draw from the global generator
+        return LatentCEM(env, cfg, seed=0 if seed is None else seed)
+    if kind not in PLANNERS:
+        raise ValueError(f"unknown planner {kind!r}; valid: {', '.join(PLANNERS)}")
+    if seed is not None:
+        raise ValueError(f"the {kind} planner draws from torch's global generator: seed it with "
+                         "torch.manual_seed, not make_planner(seed=...)")
     if kind == "torchrl-cem":
         return CEMPlanner(env, cfg.horizon, cfg.iterations, cfg.samples, cfg.top_k)
-    if kind == "mppi":
-        # A zero value and λ = γ = 1 make the advantage of the first step the summed reward, which
-        # telescopes to minus the terminal cost plus a constant.
-        value = ValueOperator(_ZeroValue(), in_keys=["goal_latent"])
-        adv = TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=value)
-        return MPPIPlanner(env, adv, mppi_temperature, cfg.horizon, cfg.iterations, cfg.samples, cfg.top_k)
-    raise ValueError(f"unknown planner {kind!r}; valid: {', '.join(PLANNERS)}")
+    # A zero value and λ = γ = 1 make the advantage of the first step the summed reward, which
+    # telescopes to minus the terminal cost plus a constant.
+    value = ValueOperator(_ZeroValue(), in_keys=["goal_latent"])
+    adv = TDLambdaEstimator(gamma=1.0, lmbda=1.0, value_network=value)
+    return MPPIPlanner(env, adv, mppi_temperature, cfg.horizon, cfg.iterations, cfg.samples, cfg.top_k)
 
 
 class _ZeroValue(torch.nn.Module):
