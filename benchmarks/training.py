@@ -2,11 +2,13 @@
 
     python benchmarks/training.py [--scene tworoom] [--batch 32] [--repeats 5]
 
-The earlier step is fp32 with the tokenizer as first written (``amax`` pooling, the second MLP
-applied to ``[f, max f]`` at every point); today's pools with ``max(...).values``, applies the
-pooled half of that linear map once per group, and runs under bfloat16 autocast (the CPU preset's
-``TrainConfig.precision``). The two are timed alternately on the same batch, so a machine shared
-with other jobs slows both alike; the table also splits today's step into its parts.
+The earlier step is the tokenizer as first written (``amax`` pooling, the second MLP applied to
+``[f, max f]`` at every point); today's pools with ``max(...).values`` and applies the pooled half
+of that linear map once per group (the same function). Both run in fp32, the CPU preset's
+precision; a third row runs today's step under bfloat16 autocast, which is faster on CPUs with
+AMX-BF16 but cannot resolve Two-Room's agent (see ``cpu_preset``). The steps are timed alternately
+on the same batch, so a machine shared with other jobs slows them alike; the table also splits
+today's step into its parts.
 """
 
 from __future__ import annotations
@@ -14,8 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from contextlib import nullcontext
-
 import numpy as np
 import torch
 
@@ -25,6 +25,7 @@ from torchrl_pcjepa.models import PointJEPA, preset
 from torchrl_pcjepa.models import encoder as encoder_module
 from torchrl_pcjepa.models.grouping import group
 from torchrl_pcjepa.models.objectives import sigreg
+from torchrl_pcjepa.train import precision_context
 
 
 def _earlier_tokenizer(self, offsets):
@@ -61,11 +62,11 @@ def main() -> None:
     batch = _windows(args.scene, args.batch, cfg.train.window)
     load = os.getloadavg()[0]
 
-    def step_fn(earlier: bool):
+    def step_fn(earlier: bool, precision: str = "fp32"):
         torch.manual_seed(0)
         model = PointJEPA(cfg).train()
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
-        autocast = nullcontext() if earlier else torch.autocast("cpu", dtype=torch.bfloat16)
+        autocast = precision_context(precision)
 
         def step():
             saved = encoder_module.Tokenizer.forward
@@ -83,7 +84,8 @@ def main() -> None:
 
         return step
 
-    steps = {"earlier": step_fn(True), "today": step_fn(False)}
+    steps = {"earlier (fp32)": step_fn(True), "today (fp32)": step_fn(False),
+             "today, bf16 autocast": step_fn(False, "bf16")}
     for fn in steps.values():
         fn()  # numba and allocator warm-up
     times: dict = {k: [] for k in steps}
@@ -98,19 +100,13 @@ def main() -> None:
     model = PointJEPA(cfg).train()
     clouds = batch["point_cloud"].reshape(-1, *batch["point_cloud"].shape[-2:])
     e = cfg.encoder
-    bf16 = lambda: torch.autocast("cpu", dtype=torch.bfloat16)  # noqa: E731
-
     def encoder_fb():
-        with bf16():
-            z = model.projector(model.encoder(clouds))
-        z.float().sum().backward()
+        model.projector(model.encoder(clouds)).sum().backward()
 
     z = torch.randn(args.batch, cfg.train.window, e.latent, requires_grad=True)
 
     def predictor_fb():
-        with bf16():
-            p = model.predict(z[:, :model.context], batch["action"][:, :model.context])
-        p.float().sum().backward()
+        model.predict(z[:, :model.context], batch["action"][:, :model.context]).sum().backward()
 
     def sigreg_fb():
         sigreg(z.transpose(0, 1), cfg.objective.sigreg_projections, cfg.objective.sigreg_knots).backward()
@@ -131,8 +127,8 @@ def main() -> None:
     print("| step | s/step (median) | windows/s | ratio |")
     print("|---|---|---|---|")
     for k in steps:
-        print(f"| {k} | {med[k]:.3f} | {windows / med[k]:.1f} | {med['earlier'] / med[k]:.2f}x |")
-    print("\n| part of today's step | s (median) |")
+        print(f"| {k} | {med[k]:.3f} | {windows / med[k]:.1f} | {med['earlier (fp32)'] / med[k]:.2f}x |")
+    print("\n| part of today's fp32 step | s (median) |")
     print("|---|---|")
     for name, fn in parts.items():
         print(f"| {name} | {median_seconds(fn, args.repeats):.3f} |")

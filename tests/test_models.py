@@ -49,6 +49,23 @@ def test_latent_moves_when_the_agent_moves_a_centimetre():
     assert torch.equal(a, c) and (a - b).abs().max() > 1e-6  # a change, not float noise: a == c
 
 
+def test_cpu_preset_trains_at_a_precision_that_resolves_the_two_room_agent():
+    """Under bf16 autocast a 10 px move of the agent (about 20 returns of 8,000) changed the latent
+    by 37 times less than the rounding did, and a Two-Room model trained so could not see it."""
+    from torchrl_pcjepa.train import precision_context
+
+    env = make_env("tworoom")
+    torch.manual_seed(0)
+    jepa = PointJEPA(preset("cpu", "tworoom")).eval()
+    clouds = torch.stack([env.cloud_of(np.array([160.0, 150.0])), env.cloud_of(np.array([170.0, 150.0]))])
+    with torch.no_grad():
+        exact = jepa.encode(clouds)
+        with precision_context(jepa.cfg.train.precision):
+            trained = jepa.encode(clouds).float()
+    move, seen = exact[1] - exact[0], trained[1] - trained[0]
+    assert (seen - move).norm() < 0.1 * move.norm()
+
+
 @pytest.mark.parametrize("bad,msg", [(torch.zeros(2, 100, 2), "shape"),
                                      (torch.full((100, 3), float("nan")), "NaN"),
                                      (-torch.ones(1, 100, 3), "all-miss")])

@@ -37,7 +37,7 @@ from torchrl_pcjepa.models.jepa import PointJEPA
 from torchrl_pcjepa.models.objectives import sigreg
 from torchrl_pcjepa.monitor import PlanningMonitor
 
-__all__ = ["train", "calibrated", "collapse_monitor", "warmup_cosine"]
+__all__ = ["train", "calibrated", "collapse_monitor", "warmup_cosine", "precision_context"]
 
 
 def warmup_cosine(total: int, warmup: float):
@@ -88,6 +88,13 @@ def calibrated(model: PointJEPA, windows: TrainingWindows, batches: int = 8) -> 
     windows.sampler.generator.set_state(state)
     torch.set_rng_state(rng)  # dropout drew from it
     return m.eval()
+
+
+def precision_context(precision: str, device_type: str = "cpu"):
+    """The autocast context a training step runs its forward pass in: ``"bf16"`` or ``"fp32"``."""
+    if precision not in ("bf16", "fp32"):
+        raise ValueError(f"precision must be 'bf16' or 'fp32', got {precision!r}")
+    return torch.autocast(device_type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
 
 
 def _distributed() -> tuple[int, int]:
@@ -180,10 +187,7 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         step = saved["step"]
         best = tuple(saved["best"]) if saved.get("best") is not None else None
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    if t.precision not in ("bf16", "fp32"):
-        raise ValueError(f"precision must be 'bf16' or 'fp32', got {t.precision!r}")
-    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if t.precision == "bf16"
-                else nullcontext())
+    autocast = precision_context(t.precision, device.type)
     monitor = None
     if monitor_pairs and rank == 0:
         _, val_ids = split_episodes(len(ds.meta.episodes), t.val_fraction, t.seed)

@@ -106,7 +106,7 @@ class TrainConfig:
     epochs: int = 10
     schedule_epochs: int | None = None  # the cosine schedule's length; None: ``epochs``
     grad_clip: float = 1.0
-    precision: str = "bf16"  # autocast dtype of the forward pass, on GPUs and CPUs alike; or "fp32"
+    precision: str = "bf16"  # autocast dtype of the forward pass ("bf16" or "fp32")
     window: int = 4
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
@@ -187,7 +187,8 @@ def cpu_preset(cfg: WorldModelConfig) -> WorldModelConfig:
     4-deep, 3-head trunk (0.51 M parameters against 5.5 M); a 3-block predictor of 4 heads × 32 with
     a 384 MLP (0.54 M against 10.8 M) at the encoder's latent width; projector hidden 512 (1.27 M
     parameters in all); learning rate 3e-4 and batch 32 windows, since a small model trained for
-    about an hour needs larger steps than the paper's 10 epochs at 5e-5.
+    about an hour needs larger steps than the paper's 10 epochs at 5e-5; fp32, since bf16 autocast
+    cannot resolve Two-Room's small agent.
     """
     e, p, o, t = cfg.encoder, cfg.predictor, cfg.objective, cfg.train
     cfg.encoder = dataclasses.replace(e, tokens=SCENE_GEOMETRY[cfg.scene].cpu_tokens, group_size=16, tokenizer_hidden=(64, 128),
@@ -196,5 +197,9 @@ def cpu_preset(cfg: WorldModelConfig) -> WorldModelConfig:
                                         action_hidden=192, projector_hidden=512)
     cfg.objective = dataclasses.replace(o, decoder_depth=2, decoder_heads=4, decoder_head_dim=32,
                                         decoder_ffn=256, sigreg_projections=256)
-    cfg.train = dataclasses.replace(t, lr=3e-4, batch_size=32, epochs=4, schedule_epochs=None)
+    # fp32: under bf16 autocast a Two-Room model's validation prediction loss was 1.37 where the
+    # same weights gave 0.081 in fp32 (the agent's few returns move the latent by less than bf16
+    # resolves); Cube's was 0.033 either way.
+    cfg.train = dataclasses.replace(t, lr=3e-4, batch_size=32, epochs=4, schedule_epochs=None,
+                                    precision="fp32")
     return cfg
