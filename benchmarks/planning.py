@@ -79,8 +79,9 @@ def main() -> None:
                 t_stock = median_seconds(lambda: stock(td.clone()), args.repeats)
                 fp32 = make_planner("ours", env, fp32_cfg, seed=0)
                 tdb = td.unsqueeze(0) if batch == 1 else td
-                plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(batch, 1, cfg.horizon, -1)
-                plan32 = fp32(td.clone())["plan"].reshape(batch, 1, cfg.horizon, -1)
+                shape = (batch, 1, cfg.horizon, -1)
+                plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(shape)
+                plan32 = fp32(td.clone())["plan"].reshape(shape)
                 c16 = fp32.terminal_cost(tdb, plan16).mean()
                 c32 = fp32.terminal_cost(tdb, plan32).mean()
                 print(f"| {name} | {batch} | {history} | {t_ours:.2f} | {t_stock:.2f} "

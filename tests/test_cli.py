@@ -20,3 +20,69 @@ def test_unknown_scene_is_named():
     r = subprocess.run([sys.executable, "-m", "torchrl_pcjepa.cli", "render", "pong"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "valid names" in r.stderr
+
+
+def _eval_output(folder, per_seed, seeds=(1, 25, 35), episodes=50, data="/data/cube", scene="cube"):
+    """A pcjepa eval output folder as evaluate() writes it: results.json and the journal header."""
+    import json
+
+    folder.mkdir()
+    config = {"seeds": list(seeds), "episodes": episodes, "goal_offset": 25, "budget": 50,
+              "planner": "ours", "policy": "mpc", "receding": 5}
+    (folder / "results.json").write_text(json.dumps({
+        "scene": scene, "checkpoint": f"/runs/{folder.name}/model.json", "config": config,
+        "seeds": list(seeds), "solved_at_start_percent": 4.0, "per_seed": list(per_seed),
+        "mean": sum(per_seed) / len(per_seed), "sd": 0.0, "episodes": episodes * len(seeds),
+        "solve_seconds_mean": 0.5}))
+    (folder / "episodes.jsonl").write_text(json.dumps({"scene": scene, "data": data, "checkpoint": None,
+                                                       "config": config}) + "\n")
+    return folder
+
+
+def test_compare_reports_the_paired_tests(tmp_path, capsys):
+    from scipy import stats
+
+    a = _eval_output(tmp_path / "lewm", [70, 62, 66])
+    b = _eval_output(tmp_path / "djepa", [84, 80, 86])
+    assert main(["compare", str(a), str(b / "results.json")]) == 0
+    out = capsys.readouterr().out
+    p = stats.ttest_rel([70, 62, 66], [84, 80, 86]).pvalue
+    assert "| -17.3 |" in out and f"| {p:.3f} |" in out and "TOST p (±10)" in out
+    assert "A and B differ" in out and "A is 17.3 points worse" in out
+    assert "Equivalence within ±10 points is not established" in out
+    assert main(["compare", str(a), str(b), "--margin", "30"]) == 0
+    assert "Equivalent within ±30 points" in capsys.readouterr().out
+
+
+def test_compare_pairs_by_seed_and_refuses_other_lists(tmp_path, capsys):
+    a = _eval_output(tmp_path / "a", [70, 62, 66])
+    shuffled = _eval_output(tmp_path / "b", [66, 70, 62], seeds=(35, 1, 25))  # the same runs, reordered
+    assert main(["compare", str(a), str(shuffled)]) == 0
+    assert "| +0.0 |" in capsys.readouterr().out
+    others = {"seeds: [1, 25, 35] vs [1, 25, 36]": dict(seeds=(1, 25, 36)),
+              "episodes per seed: 50 vs 20": dict(episodes=20),
+              "dataset: /data/cube vs /data/cube-again": dict(data="/data/cube-again"),
+              "scene: cube vs reacher": dict(scene="reacher")}
+    for i, (named, kwargs) in enumerate(others.items()):
+        c = _eval_output(tmp_path / f"c{i}", [60, 60, 60], **kwargs)
+        assert main(["compare", str(a), str(c)]) == 2
+        err = capsys.readouterr().err
+        assert "different start-goal lists" in err and named in err, err
+    assert main(["compare", str(a), str(tmp_path / "nowhere")]) == 2
+    assert "no pcjepa eval results" in capsys.readouterr().err
+
+
+def test_attention_draws_the_rollout_beside_the_view(tmp_path, capsys):
+    import torch
+    from conftest import tiny_config
+
+    from torchrl_pcjepa.models import PointJEPA, save_world_model
+
+    torch.manual_seed(0)
+    ckpt = save_world_model(tmp_path / "model", PointJEPA(tiny_config("tworoom")), [0.0, 0.0], [1.0, 1.0])
+    out = tmp_path / "attn.png"
+    assert main(["attention", "--ckpt", str(ckpt), "--out", str(out), "--seed", "1"]) == 0
+    assert "of the CLS attention lies on the moving entities" in capsys.readouterr().out
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 50_000
+    assert main(["attention", "--ckpt", str(ckpt), "--env", "reacher", "--out", str(out)]) == 2
+    assert "trained on scene 'tworoom', the env is 'reacher'" in capsys.readouterr().err

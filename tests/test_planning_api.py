@@ -1,5 +1,6 @@
 """The planning parts as a TorchRL user composes them: specs, batched envs, runners, devices."""
 
+import re
 from functools import partial
 from pathlib import Path
 
@@ -177,33 +178,22 @@ def test_planning_runs_on_the_model_device():
     assert len(policy.solve_times) >= 2
 
 
-README_SNIPPET = '''
-from functools import partial
-from torchrl.collectors import Collector
-from torchrl.envs import SerialEnv
-from torchrl_pcjepa import make_env
-from torchrl_pcjepa.models import load_world_model
-from torchrl_pcjepa.planning import CEMConfig, LatentEnv, LatentMPC, make_planner, mpc_env
-from torchrl_pcjepa.planning.window import newest, record_action
+def _python_blocks(markdown: Path) -> list[str]:
+    """The fenced ``python`` blocks of a Markdown page, in order."""
+    return re.findall(r"^```python\n(.*?)^```", markdown.read_text(), flags=re.S | re.M)
 
-wm = load_world_model("checkpoints/cube-point-lewm-cpu.json")
-latent = LatentEnv(wm.model, wm.action_mean, wm.action_std)           # a ModelBasedEnvBase
-policy = LatentMPC(make_planner("ours", latent, CEMConfig(iterations=5)))  # or "torchrl-cem", "mppi"
-envs = SerialEnv(2, [partial(make_env, "cube", max_episode_steps=n) for n in (50, 100)])
-env = mpc_env(envs, policy)           # blocks of 5 actions, latent window, goal latent, the plan
-for batch in Collector(env, policy, frames_per_batch=4, total_frames=8):
-    print(batch["next", "reward"].sum(), batch["history_len"].squeeze(-1).tolist())
-'''
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC_PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def test_the_docs_hold_python_blocks_to_run():
+    assert len(_python_blocks(ROOT / "README.md")) >= 2
 
 
 @pytest.mark.slow
-def test_the_readme_collector_snippet_runs_as_written(monkeypatch):
-    from torchrl_pcjepa.models import CheckpointError, load_world_model
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        load_world_model(root / "checkpoints" / "cube-point-lewm-cpu.json")
-    except CheckpointError as err:
-        pytest.skip(f"the shipped checkpoint does not load: {err}")
-    monkeypatch.chdir(root)
-    exec(compile(README_SNIPPET, "README.md", "exec"), {})
+@pytest.mark.parametrize("page", DOC_PAGES, ids=lambda p: p.name)
+def test_the_python_blocks_of_the_docs_run_as_written(page, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    for i, block in enumerate(_python_blocks(page)):
+        exec(compile(block, f"{page.name} block {i + 1}", "exec"), {})

@@ -98,6 +98,39 @@ def _cmd_eval(args) -> None:
           f"({s['solved_at_start_percent']:.1f} % of the pairs start solved); results in {args.out}")
 
 
+def _cmd_probe(args) -> None:
+    from torchrl_pcjepa.analysis.probe import format_probe_table, probe
+
+    s = probe(args.ckpt, args.data, args.out, every=args.every, seed=args.seed,
+              batch_size=args.batch_size, device=args.device, epochs=args.mlp_epochs)
+    print(format_probe_table(s))
+    print(f"wrote probe.md, probe.csv and probe.png to {args.out} (latents cached in {args.out}/latents)")
+
+
+def _cmd_attention(args) -> None:
+    from torchrl_pcjepa.analysis.attention import attention_figure
+
+    s = attention_figure(args.ckpt, args.out, env=args.env, seed=args.seed)
+    print(f"{s['scene']}: {100 * s['moving_attention']:.1f} % of the CLS attention lies on the moving "
+          f"entities ({100 * s['moving_returns']:.1f} % of the returns; the tokens' balls hold "
+          f"{100 * s['covered_returns']:.0f} % of the returns); wrote {args.out}")
+
+
+def _cmd_compare(args) -> None:
+    from torchrl_pcjepa.analysis.stats import (check_same_lists, format_comparison, load_eval,
+                                               paired_comparison, paired_rates)
+
+    a, b = load_eval(args.a), load_eval(args.b)
+    check_same_lists(a, b)
+    if None in (a["data"], b["data"]):
+        print("pcjepa compare: warning: an output does not record its dataset, so only its seeds, "
+              "episodes and scene were checked", file=sys.stderr)
+    if a["config"].get("budget") != b["config"].get("budget"):
+        print(f"pcjepa compare: note: the budgets differ ({a['config'].get('budget')} vs "
+              f"{b['config'].get('budget')} env steps)", file=sys.stderr)
+    print(format_comparison(a, b, paired_comparison(*paired_rates(a, b), margin=args.margin)))
+
+
 def _bytes_per_frame(ds) -> float:
     from pathlib import Path
 
@@ -176,6 +209,31 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--out", default="eval")
     e.set_defaults(func=_cmd_eval)
+
+    pr = sub.add_parser("probe", help="ridge and MLP probes from a model's latent to privileged state")
+    pr.add_argument("--ckpt", required=True, help="model.json of a trained world model")
+    pr.add_argument("--data", required=True, help="dataset folder of the model's scene")
+    pr.add_argument("--out", default="probe", help="folder for probe.md/.csv/.png and the latent cache")
+    pr.add_argument("--every", type=int, default=10, help="probe every N-th frame of each episode")
+    pr.add_argument("--seed", type=int, default=0, help="episode split and MLP initialisation")
+    pr.add_argument("--batch-size", dest="batch_size", type=int, default=64, help="clouds per encoder call")
+    pr.add_argument("--mlp-epochs", dest="mlp_epochs", type=int, default=200,
+                    help="most epochs of each MLP probe (the cosine schedule's length; early stopping)")
+    pr.add_argument("--device", default="cpu")
+    pr.set_defaults(func=_cmd_probe)
+
+    at = sub.add_parser("attention", help="CLS attention rollout drawn on a scan beside the simulator view")
+    at.add_argument("--ckpt", required=True, help="model.json of a trained world model")
+    at.add_argument("--env", default=None, help="scene to scan (default: the checkpoint's)")
+    at.add_argument("--out", default="attn.png")
+    at.add_argument("--seed", type=int, default=0, help="env seed: which start state is scanned")
+    at.set_defaults(func=_cmd_attention)
+
+    cp = sub.add_parser("compare", help="paired t-test and TOST of two pcjepa eval outputs on the same lists")
+    cp.add_argument("a", help="an eval output folder (or its results.json)")
+    cp.add_argument("b", help="another one, evaluated on the same start-goal lists")
+    cp.add_argument("--margin", type=float, default=10.0, help="TOST equivalence margin in points")
+    cp.set_defaults(func=_cmd_compare)
     return p
 
 

@@ -120,3 +120,41 @@ class PointEncoder(nn.Module):
             x = blk(x)
         z = self.head(self.norm(x[:, 0])).reshape(*lead, -1)
         return z[0] if squeeze else z
+
+    @torch.no_grad()
+    def attention_weights(self, cloud: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The latents and every trunk block's attention weights, recomputed from the same modules.
+
+        :meth:`forward` asks its attention layers for no weights (that keeps PyTorch's fused kernel);
+        this method runs the same tokens through the same blocks with ``need_weights=True``, so the
+        latents agree with :meth:`forward` to float rounding. Sequence position 0 is the CLS token,
+        position ``1 + k`` the token of FPS centre ``k``. Eval mode only: in training mode each call
+        advances the ball query's seed, which would shift the draws of the training that follows.
+
+        Args:
+            cloud: ``(B, N, 3)`` sensor-frame clouds, misses at −1.
+
+        Returns:
+            ``latents (B, D)`` and ``weights (B, depth, heads, 1 + K, 1 + K)``, each row a
+            distribution over the keys.
+
+        Examples:
+            >>> from torchrl_pcjepa.models.config import preset
+            >>> enc = PointEncoder(preset("cpu", "tworoom").encoder).eval()
+            >>> cloud = torch.rand(1, 500, 3) * torch.tensor([2.0, 2.0, 0.3]) + torch.tensor([3.0, -1, -0.5])
+            >>> z, w = enc.attention_weights(cloud)
+            >>> w.shape, bool(torch.allclose(z, enc(cloud), atol=1e-5))
+            (torch.Size([1, 4, 3, 129, 129]), True)
+        """
+        if self.training:
+            raise ValueError("attention_weights needs the encoder in eval mode (call .eval() first)")
+        tok, _ = self.tokens(cloud)
+        x = torch.cat([self.cls.expand(tok.shape[0], -1, -1), tok], 1)
+        weights = []
+        for blk in self.blocks:
+            h = blk.norm1(x)
+            out, w = blk.attn(h, h, h, need_weights=True, average_attn_weights=False)
+            x = x + out
+            x = x + blk.mlp(blk.norm2(x))
+            weights.append(w)
+        return self.head(self.norm(x[:, 0])), torch.stack(weights, 1)

@@ -1,13 +1,13 @@
 """Latent MPC on a real point-cloud env, through TorchRL transforms and a planner module.
 
-    policy = LatentMPC(planner)                  # any MPCPlannerBase on a LatentEnv
-    env = mpc_env(base_env, policy)              # TransformedEnv(base_env, Compose(
-                                                 #   MultiAction(...),   one outer step = one block
-                                                 #   InitTracker(),      is_init: an episode starts
-                                                 #   LatentHistory(wm),  the context window
-                                                 #   GoalCloudToLatent(wm),      goal_latent, on reset
-                                                 #   policy.make_tensordict_primer()))   the plan
-    rollout = env.rollout(10, policy)            # or a Collector, over SerialEnv / ParallelEnv too
+    policy = LatentMPC(planner)        # any MPCPlannerBase on a LatentEnv
+    env = mpc_env(base_env, policy)    # TransformedEnv(base_env, Compose(
+                                       #     MultiAction(...),                  one outer step = one block
+                                       #     InitTracker(),                     is_init: an episode starts
+                                       #     LatentHistory(jepa),               the context window
+                                       #     GoalCloudToLatent(jepa),           goal_latent, on reset
+                                       #     policy.make_tensordict_primer()))  the rest of the plan
+    data = env.rollout(10, policy)     # or a Collector; base_env may be a SerialEnv or ParallelEnv
 
 Everything that changes during an episode (the window, the goal latent, the rest of the plan)
 travels in the tensordict and is reset per environment through TorchRL's ``_reset`` masks; the
@@ -52,12 +52,12 @@ def _restarted(tensordict: TensorDictBase, batch_size: torch.Size) -> torch.Tens
 def _encoded(encoder, td: TensorDictBase, rows: torch.Tensor | None) -> torch.Tensor:
     """``encoder``'s latents of ``td``'s clouds on ``td``'s device, computed on the model's device;
     rows outside the mask ``rows`` are left zero (the reset merge keeps their old values)."""
-    device = next(encoder.parameters()).device
+    device, home = next(encoder.parameters()).device, td.get(encoder.in_keys[0]).device
     clouds = td.select(*encoder.in_keys)
     with torch.no_grad():
         if rows is None:
-            return encoder(clouds.to(device))[encoder.out_keys[0]].to(td.device)
-        z = encoder(clouds[rows].to(device))[encoder.out_keys[0]].to(td.device)
+            return encoder(clouds.to(device))[encoder.out_keys[0]].to(home)
+        z = encoder(clouds[rows].to(device))[encoder.out_keys[0]].to(home)
     out = z.new_zeros(*td.batch_size, z.shape[-1])
     out[rows] = z
     return out
@@ -69,14 +69,15 @@ class GoalCloudToLatent(Transform):
     Examples:
         >>> from torchrl_pcjepa import make_env
         >>> from torchrl_pcjepa.models import PointJEPA, preset
-        >>> env = TransformedEnv(make_env("tworoom"), GoalCloudToLatent(PointJEPA(preset("cpu", "tworoom"))))
+        >>> jepa = PointJEPA(preset("cpu", "tworoom")).eval()
+        >>> env = TransformedEnv(make_env("tworoom"), GoalCloudToLatent(jepa))
         >>> env.reset()["goal_latent"].shape
         torch.Size([96])
     """
 
     def __init__(self, jepa) -> None:
         super().__init__(in_keys=["goal_point_cloud"], out_keys=["goal_latent"])
-        self.encoder = jepa.encoder_module("goal_point_cloud", "goal_latent")
+        self.encoder = jepa.eval().encoder_module("goal_point_cloud", "goal_latent")  # eval: fixed ball draws
         self.latent_dim = jepa.cfg.encoder.latent
 
     def _reset(self, tensordict, tensordict_reset):
@@ -104,7 +105,8 @@ class LatentHistory(Transform):
     Examples:
         >>> from torchrl_pcjepa import make_env
         >>> from torchrl_pcjepa.models import PointJEPA, preset
-        >>> env = TransformedEnv(make_env("tworoom"), LatentHistory(PointJEPA(preset("cpu", "tworoom"))))
+        >>> jepa = PointJEPA(preset("cpu", "tworoom")).eval()
+        >>> env = TransformedEnv(make_env("tworoom"), LatentHistory(jepa))
         >>> td = env.reset()
         >>> td["latent_history"].shape, td["history_len"].item()
         (torch.Size([3, 96]), 1)
@@ -112,7 +114,7 @@ class LatentHistory(Transform):
 
     def __init__(self, jepa) -> None:
         super().__init__(in_keys=["point_cloud", "action_block"], out_keys=list(WINDOW_KEYS))
-        self.encoder = jepa.encoder_module()
+        self.encoder = jepa.eval().encoder_module()  # eval: fixed ball draws
         self.context, self.latent_dim = jepa.context, jepa.cfg.encoder.latent
         self.action_dim = jepa.cfg.predictor.action_dim
 

@@ -1,0 +1,306 @@
+"""Analysis tools: paired statistics, latent probes, CLS attention rollout, and the encoder they read."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import tiny_config
+from scipy import stats as sps
+
+from torchrl_pcjepa.analysis.attention import (attention_rollout, cls_attention_map, points_attention,
+                                               token_cover)
+from torchrl_pcjepa.analysis.probe import (PROPERTIES, encode_rows, episode_splits, probe_rows,
+                                           property_values, run_probes)
+from torchrl_pcjepa.analysis.stats import paired_comparison
+from torchrl_pcjepa.cli import main
+from torchrl_pcjepa.data.dataset import open_dataset, ranges_to_cloud
+from torchrl_pcjepa.models import PointJEPA, load_world_model, save_world_model
+from torchrl_pcjepa.models.encoder import PointEncoder
+from torchrl_pcjepa.models.grouping import group
+
+# --------------------------------------------------------------------------------------------------
+# paired statistics
+
+A10 = [88, 84, 90, 82, 86, 92, 80, 86, 88, 84]
+B10 = [86, 85, 84, 80, 88, 86, 78, 82, 90, 80]
+
+
+def test_paired_t_test_and_interval_equal_scipy():
+    r = paired_comparison(A10, B10)
+    ref = sps.ttest_rel(A10, B10)
+    ci = ref.confidence_interval(0.95)
+    assert r.t == pytest.approx(ref.statistic, rel=1e-12)
+    assert r.p_ttest == pytest.approx(ref.pvalue, rel=1e-10)
+    assert r.ci95 == pytest.approx((ci.low, ci.high), rel=1e-12)
+    assert r.diff == pytest.approx(np.mean(A10) - np.mean(B10)) and r.df == 9
+
+
+def _t4_cdf(t):
+    """Student's t CDF with 4 degrees of freedom, in closed form."""
+    x = t * t / 4
+    return 0.5 + 3 / 8 * t / math.sqrt(1 + x) * (1 - t * t / (12 * (1 + x)))
+
+
+def test_tost_equals_a_hand_computation():
+    a, b = [80, 84, 90, 76, 86], [78, 85, 86, 75, 80]  # differences 2, -1, 4, 1, 6
+    mean, sd = 2.4, math.sqrt(29.2 / 4)
+    se = sd / math.sqrt(5)
+    p_low = 1 - _t4_cdf((mean + 10) / se)  # H0: Δ <= -10
+    p_high = _t4_cdf((mean - 10) / se)     # H0: Δ >= +10
+    r = paired_comparison(a, b, margin=10)
+    assert r.p_tost == pytest.approx(max(p_low, p_high), rel=1e-9)
+    assert r.p_tost == pytest.approx(0.0016319827736, rel=1e-9)
+    # a margin inside the interval cannot be established: both the direction and the size matter
+    tight = paired_comparison(a, b, margin=2)
+    assert tight.p_tost == pytest.approx(_t4_cdf((mean - 2) / se), rel=1e-9) and tight.p_tost > 0.05
+
+
+def test_degenerate_inputs_follow_scipy_or_are_refused():
+    same = paired_comparison([50, 60, 70], [50, 60, 70])
+    assert math.isnan(same.p_ttest) and same.p_tost == 0.0  # no difference on any seed
+    shifted = paired_comparison([52, 62, 72], [50, 60, 70])
+    assert shifted.p_ttest == sps.ttest_rel([52, 62, 72], [50, 60, 70]).pvalue == 0.0
+    with pytest.raises(ValueError, match="at least 2 seeds"):
+        paired_comparison([50], [40])
+    with pytest.raises(ValueError, match="equally long"):
+        paired_comparison([50, 60], [40, 50, 60])
+    with pytest.raises(ValueError, match="margin must be positive"):
+        paired_comparison([50, 60], [40, 50], margin=0)
+
+
+# --------------------------------------------------------------------------------------------------
+# latent probes
+
+
+@pytest.fixture(scope="module")
+def reacher_data(tmp_path_factory):
+    from torchrl_pcjepa.data.collect import collect
+
+    folder = tmp_path_factory.mktemp("analysis") / "reacher"
+    collect("reacher", 3, folder, workers=2, max_steps=60, progress=False)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def reacher_ckpt(reacher_data):
+    torch.manual_seed(0)
+    model = PointJEPA(tiny_config("reacher")).eval()
+    return save_world_model(reacher_data.parent / "model", model, [0.0, 0.0], [1.0, 1.0])
+
+
+def test_splits_hold_whole_episodes_in_72_8_20_proportion(reacher_data):
+    s = episode_splits(np.repeat(np.arange(100), 7), seed=3)
+    assert [int(s[k].sum()) // 7 for k in ("train", "val", "test")] == [72, 8, 20]
+    ds = open_dataset(reacher_data)
+    rows = probe_rows(ds, 10)
+    assert (ds.frames["step"][rows] % 10 == 0).all() and len(rows) == 3 * 7  # steps 0, 10, ..., 60
+    ep = ds.frames["episode"][rows].numpy()
+    s = episode_splits(ep)
+    seen = [set(ep[s[k]]) for k in ("train", "val", "test")]
+    assert all(len(x) == 1 for x in seen) and set.union(*seen) == set(ep)  # one each, disjoint
+    assert (s["train"] ^ s["val"] ^ s["test"]).all()
+    with pytest.raises(ValueError, match="at least 3 episodes"):
+        episode_splits(np.array([0, 0, 1, 1]))
+
+
+def test_properties_read_the_state_layouts():
+    v = property_values("reacher", np.array([[0.0, np.pi / 2, 0.3, -0.4]]), np.arange(6.0)[None])
+    assert np.allclose(v["joint angles (headings)"], [[1, 0, 0, 1]])
+    assert v["joint velocities"].tolist() == [[0.3, -0.4]] and v["fingertip position"].tolist() == [[3, 4, 5]]
+    qpos = np.zeros(41)
+    qpos[17:21] = [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]  # a quarter turn about z: looks unturned
+    yaw = property_values("cube", qpos[None], np.zeros((1, 3)))["cube yaw, mod 90° (heading of 4·yaw)"]
+    assert np.allclose(yaw, [[1, 0]])
+    assert set(PROPERTIES) == {"tworoom", "pusht", "reacher", "cube"}
+    with pytest.raises(ValueError, match="no probe properties"):
+        property_values("pong", np.zeros((1, 2)), np.zeros((1, 3)))
+
+
+def test_probes_recover_a_linear_latent_and_not_shuffled_ones(reacher_data):
+    ds = open_dataset(reacher_data)
+    rows = probe_rows(ds, 1)  # every frame: 61 training frames for 12 property values
+    fr = ds.frames[torch.as_tensor(rows)]
+    values = property_values("reacher", fr["state"].numpy(), fr["target"].numpy())
+    truth = np.concatenate(list(values.values()), 1)
+    latents = truth @ np.random.default_rng(0).normal(size=(truth.shape[1], 32))
+    splits = episode_splits(fr["episode"].numpy())
+    for r in run_probes(latents, values, splits, epochs=5):
+        assert r.linear_r2 > 0.999 and r.linear_mse < 1e-3 * np.var(values[r.property]), r
+    shuffled = latents[np.random.default_rng(1).permutation(len(latents))]
+    for r in run_probes(shuffled, values, splits, epochs=20):
+        assert r.linear_r2 < 0.1 and r.mlp_r2 < 0.1, r
+
+
+def test_mlp_probe_decodes_what_is_held_but_not_linearly():
+    # the latent holds an angle linearly; its heading (cos, sin) is then a nonlinear read-out
+    rng = np.random.default_rng(0)
+    angle = rng.uniform(-np.pi, np.pi, 1200)
+    latents = angle[:, None] * rng.normal(size=(1, 16)) + 0.01 * rng.normal(size=(1200, 16))
+    values = {"heading": np.stack([np.cos(angle), np.sin(angle)], 1)}
+    r = run_probes(latents, values, episode_splits(np.repeat(np.arange(60), 20)), epochs=60)[0]
+    assert r.linear_r2 < 0.6 and r.mlp_r2 > 0.95, r
+
+
+def test_probe_command_writes_its_table_and_resumes_from_its_cache(reacher_data, reacher_ckpt, tmp_path,
+                                                                     capsys):
+    out = tmp_path / "probe"
+    args = ["probe", "--ckpt", str(reacher_ckpt), "--data", str(reacher_data), "--out", str(out),
+            "--mlp-epochs", "5", "--batch-size", "8"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    for p in PROPERTIES["reacher"]:
+        assert f"| {p.name} | {p.unit} |" in printed
+    assert (out / "probe.md").read_text().strip() in printed
+    assert (out / "probe.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    csv_rows = (out / "probe.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("property,unit,dims,linear_mse,linear_r2") and len(csv_rows) == 5
+
+    cached = out / "latents" / "00000000.npy"
+    kept = cached.stat().st_mtime_ns
+    assert main(args) == 0
+    assert cached.stat().st_mtime_ns == kept  # read back, not encoded again
+    ds = open_dataset(reacher_data)
+    cloud = ranges_to_cloud(ds.frames["ranges"][probe_rows(ds, 10)[:1]], ds.directions())
+    with torch.no_grad():
+        z = load_world_model(reacher_ckpt).model.encode(cloud).numpy()
+    assert np.allclose(np.load(cached)[:1], z, atol=1e-6)  # the model's latent (up to batch rounding)
+
+    other = PointJEPA(tiny_config("reacher")).eval()
+    ckpt2 = save_world_model(tmp_path / "other", other, [0.0, 0.0], [1.0, 1.0])
+    assert main(["probe", "--ckpt", str(ckpt2), "--data", str(reacher_data), "--out", str(out)]) == 2
+    assert "caches latents of another run (different checkpoint_sha256)" in capsys.readouterr().err
+
+
+def test_latent_cache_resumes_after_a_kill(reacher_data, reacher_ckpt, tmp_path):
+    ds, model = open_dataset(reacher_data), load_world_model(reacher_ckpt).model
+    rows = probe_rows(ds, 10)
+    key = {"checkpoint_sha256": "x"}
+    whole = encode_rows(model, ds, rows, tmp_path, key, batch_size=3, progress=False, chunk=8)
+    chunks = sorted(tmp_path.glob("*.npy"))
+    assert [len(np.load(c)) for c in chunks] == [8, 8, 5]
+    kept = chunks[0].stat().st_mtime_ns
+    chunks[1].unlink()  # killed after the first chunk; a temporary file may be left behind
+    (tmp_path / "00000008.npy.tmp").write_bytes(b"partial")
+    again = encode_rows(model, ds, rows, tmp_path, key, batch_size=5, progress=False, chunk=8)
+    assert chunks[0].stat().st_mtime_ns == kept and np.allclose(again, whole, atol=1e-6)
+    with pytest.raises(ValueError, match="different checkpoint_sha256, rows, rows_sha1"):
+        encode_rows(model, ds, rows[:-1], tmp_path, {"checkpoint_sha256": "y"}, chunk=8)
+
+
+def test_probe_refuses_a_model_of_another_scene(reacher_data, tmp_path, capsys):
+    ckpt = save_world_model(tmp_path / "tw", PointJEPA(tiny_config("tworoom")), [0.0, 0.0], [1.0, 1.0])
+    assert main(["probe", "--ckpt", str(ckpt), "--data", str(reacher_data), "--out", str(tmp_path)]) == 2
+    assert "trained on scene 'tworoom', the dataset is 'reacher'" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------
+# the encoder the attention is read from
+
+
+def _fixed_encoder():
+    """The tiny Two-Room encoder with weights drawn from numpy, independent of torch's initialisers."""
+    enc = PointEncoder(tiny_config("tworoom").encoder)
+    rng = np.random.default_rng(7)
+    with torch.no_grad():
+        for _, p in enc.named_parameters():
+            p.copy_(torch.from_numpy(rng.standard_normal(p.shape) * 0.3))
+    return enc.eval()
+
+
+def _fixed_clouds():
+    rng = np.random.default_rng(3)
+    cloud = (rng.uniform(-1, 1, (2, 600, 3)) * [1.5, 1.5, 0.2] + [4.29, 0, 0.29]).astype(np.float32)
+    cloud[:, ::7] = -1  # misses
+    return torch.from_numpy(cloud)
+
+
+def test_encoder_latents_are_those_checkpoints_were_trained_with(tmp_path):
+    enc = _fixed_encoder()
+    with torch.no_grad():
+        z = enc(_fixed_clouds())
+    # recorded with the encoder the running trainings save: a change here breaks their checkpoints
+    assert np.allclose(z[:, :6].numpy(), [
+        [0.3906393349170685, -0.8711272478103638, 0.4192720055580139, -0.4553060829639435,
+         0.12549272179603577, -1.255226492881775],
+        [0.3392776846885681, -0.6100462675094604, 0.3952983021736145, -0.5387389659881592,
+         0.5633002519607544, -1.454385757446289]], atol=1e-5, rtol=0)
+    jepa = PointJEPA(tiny_config("tworoom")).eval()
+    jepa.encoder.load_state_dict(enc.state_dict())
+    card = save_world_model(tmp_path / "m", jepa, [0.0, 0.0], [1.0, 1.0])
+    loaded = load_world_model(card).model
+    with torch.no_grad():
+        assert torch.equal(loaded.encode(_fixed_clouds()), jepa.encode(_fixed_clouds()))
+        assert torch.equal(loaded.encoder(_fixed_clouds()), z)
+
+
+def test_attention_weights_come_from_the_forward_computation():
+    enc = _fixed_encoder()
+    clouds = _fixed_clouds()
+    z, w = enc.attention_weights(clouds)
+    cfg = enc.cfg
+    assert w.shape == (2, cfg.depth, cfg.heads, 1 + cfg.tokens, 1 + cfg.tokens)
+    assert torch.allclose(w.sum(-1), torch.ones(()), atol=1e-5)
+    with torch.no_grad():
+        assert torch.allclose(z, enc(clouds), atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------
+# attention rollout and maps
+
+
+def test_rollout_is_the_product_of_head_averaged_residual_attention():
+    w = torch.softmax(torch.randn(1, 2, 3, 4, 4, generator=torch.Generator().manual_seed(0)), -1)
+    a = [(w[0, i].mean(0) + torch.eye(4)) / 2 for i in range(2)]  # rows of A + I sum to 2
+    r = (a[1] @ a[0]).double()
+    expected = r[0, 1:] / r[0, 1:].sum()
+    assert torch.allclose(attention_rollout(w)[0], expected)
+    # a trunk whose CLS attends only to token 2, everywhere, puts all the weight there
+    hard = torch.zeros(1, 3, 2, 4, 4)
+    hard[..., :, 2] = 1
+    assert attention_rollout(hard)[0].tolist() == pytest.approx([0, 1, 0])
+
+
+def test_map_puts_a_tokens_weight_on_the_points_of_its_ball():
+    g = torch.Generator().manual_seed(0)
+    near = torch.rand(40, 3, generator=g) * 0.05                      # one ball of 40 points...
+    far = torch.rand(25, 3, generator=g) * 0.05 + torch.tensor([3.0, 0, 0])  # ...and another of 25
+    cloud = torch.cat([near, torch.full((5, 3), -1.0), far])[None]     # rays 45..69 are the far ball
+    cover = token_cover(cloud, tokens=2, radius=0.2)
+    balls = [set(c) for c in cover[0].tolist()]
+    assert sorted(map(sorted, balls)) == [list(range(40)), list(range(45, 70))]
+    far_token = [i for i, b in enumerate(balls) if 45 in b][0]
+    onehot = np.eye(2)[far_token][None]
+    m = points_attention(onehot, cover, cloud.shape[1])[0]
+    assert m.sum() == pytest.approx(1) and np.allclose(m[45:], 1 / 25) and (m[:45] == 0).all()
+
+
+def test_maps_sum_to_one_and_lie_on_points_the_tokens_read():
+    from torchrl_pcjepa import make_env
+
+    jepa = PointJEPA(tiny_config("tworoom")).eval()
+    env = make_env("tworoom", seed=0)
+    clouds = torch.stack([env.reset()["point_cloud"] for _ in range(2)])
+    m = cls_attention_map(jepa, clouds)
+    assert m["points"].shape == (2, clouds.shape[1]) and np.allclose(m["points"].sum(1), 1)
+    c = jepa.encoder.cfg
+    _, drawn = group(clouds, c.tokens, c.radius, c.group_size, jepa.encoder.eval_seed)
+    for b in range(2):
+        inside = np.zeros(clouds.shape[1], bool)
+        inside[m["cover"][b].ravel()] = True
+        assert (m["points"][b][~inside] == 0).all() and (m["points"][b][inside] > 0).all()
+        assert (clouds[b][~inside] == -1).all(-1).sum() < (~inside).sum()  # some returns are in no ball
+        # token k's ball holds the very points the encoder's token k read
+        for k in range(c.tokens):
+            ball = clouds[b][np.unique(m["cover"][b, k])]
+            assert (drawn[b, k][:, None] == ball[None]).all(-1).any(1).all()
+    jepa.train()
+    calls = int(jepa.encoder.calls)
+    with pytest.raises(ValueError, match="eval mode"):
+        cls_attention_map(jepa, clouds)
+    assert int(jepa.encoder.calls) == calls  # a training run's ball-query draws are left as they were
+
+
+def test_token_cover_refuses_an_all_miss_scan():
+    with pytest.raises(ValueError, match="all-miss scan"):
+        token_cover(torch.full((1, 10, 3), -1.0), tokens=2, radius=0.1)
