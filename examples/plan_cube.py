@@ -6,7 +6,9 @@ Each episode follows the paper's protocol without needing a dataset: ogbench's s
 data policy) runs an episode, and a frame of it and the frame 25 env steps later are the start and
 the goal, taken where the cube moves in between; the goal reaches the planner as its scan. The latent MPC (our CEM on the world model's
 LatentEnv, through TorchRL's MultiAction) then runs from the start for the protocol's budget of 50
-env steps, and the executed trajectory's scans are saved as a PNG strip.
+env steps. The first episode is drawn as a PNG: the start and goal scans, the scan after every
+block of 5 actions (moving entities in red, the cube ringed, its goal a star) and the cube's
+distance to its goal against the 4 cm success radius.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from envs.policies import make_policy
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import load_world_model
 from torchrl_pcjepa.planning import CEMConfig, LatentEnv, LatentMPC, make_planner, mpc_env
-from torchrl_pcjepa.render import save_strip
+from torchrl_pcjepa.render import save_episode_png
 
 HERE = Path(__file__).resolve().parent
 
@@ -63,25 +65,31 @@ def main() -> None:
     menv = mpc_env(env, policy)
     blocks = 50 // policy.frameskip  # the protocol's budget of 50 env steps
     oracle, rng = make_policy("cube"), np.random.default_rng(args.seed)
-    successes, frames = [], []
+    successes, first = [], None
     for ep in range(args.episodes):
         start, goal = protocol_task(env.scene, oracle, rng)
         td = menv.reset(TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)},
                                    []), set_state=True)
-        start_cube, goal_cube = start[14:17], goal[14:17]
         rollout = menv.rollout(blocks, policy, tensordict=td, auto_reset=False)  # stops at success
-        clouds = [td["point_cloud"], *rollout["next", "point_cloud"]]
         ok = bool(rollout["next", "terminated"].any())
-        dist = np.linalg.norm(env.scene.get_state()[14:17] - goal_cube)
+        states = [start, *rollout["next", "state"].numpy()]
+        cubes = [env.scene.target_world(s)[0] for s in states]
+        goal_cube = env.scene.target_world(goal)[0]
+        dist = [float(np.linalg.norm(c - goal_cube)) for c in cubes]
         successes.append(ok)
-        print(f"episode {ep}: {'success' if ok else 'no success'}; cube {np.linalg.norm(start_cube - goal_cube):.3f} m "
-              f"→ {dist:.3f} m from its target")
-        if ep == 0:
-            frames = clouds
+        print(f"episode {ep}: {'success' if ok else 'no success'}; cube {dist[0]:.3f} m → {dist[-1]:.3f} m "
+              f"from its goal after {5 * (len(states) - 1)} env steps")
+        if first is None:
+            first = (td["point_cloud"].numpy(), td["goal_point_cloud"].numpy(),
+                     [c.numpy() for c in rollout["next", "point_cloud"]], goal_cube,
+                     [cubes[0], goal_cube, *cubes[1:]], dist, ok)
     print(f"success {sum(successes)}/{len(successes)}; CEM solve time median "
           f"{np.median(policy.solve_times):.2f} s over {len(policy.solve_times)} solves")
-    save_strip(args.out, [c.numpy() for c in frames], env.sensor, env.scene.ground_geoms,
-               title="OGBench Cube, episode 0: scans after each block of 5 actions")
+    start_scan, goal_scan, executed, goal_cube, entities, dist, ok = first
+    save_episode_png(args.out, start_scan, goal_scan, executed, env.sensor, env.scene.ground_geoms, dist,
+                     radius=0.04, distance_every=policy.frameskip, goal_points=goal_cube, entity_points=entities,
+                     title=f"OGBench Cube, episode 0 ({'success' if ok else 'no success'}): latent CEM with "
+                           f"{Path(args.ckpt).name}")
     print(f"wrote {args.out}")
 
 

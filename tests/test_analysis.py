@@ -304,3 +304,30 @@ def test_maps_sum_to_one_and_lie_on_points_the_tokens_read():
 def test_token_cover_refuses_an_all_miss_scan():
     with pytest.raises(ValueError, match="all-miss scan"):
         token_cover(torch.full((1, 10, 3), -1.0), tokens=2, radius=0.1)
+
+
+def test_degrade_sweeps_the_conditions_on_the_same_lists(reacher_data, reacher_ckpt, tmp_path, capsys):
+    import json
+
+    from torchrl_pcjepa.analysis.degrade import CONDITIONS, Condition, degrade
+    from torchrl_pcjepa.evaluate import EvalConfig
+
+    assert [c.name for c in CONDITIONS[1:3]] == ["noise 0.25 %, observation", "noise 0.5 %, observation"]
+    assert len(CONDITIONS) == 9 and len({c.slug for c in CONDITIONS}) == 9
+    conditions = [CONDITIONS[0], Condition("dropout 50 %", dropout=0.5, scope="both")]
+    cfg = EvalConfig(seeds=(0, 1), episodes=1)
+    rows = degrade(reacher_ckpt, reacher_data, tmp_path / "d", cfg, progress=False, conditions=conditions)
+    assert [r["condition"] for r in rows] == ["clean", "dropout 50 %, observation + goal"]
+    assert rows[1]["relative_percent"] == pytest.approx(100 * rows[1]["mean"] / rows[0]["mean"], nan_ok=True)
+    tasks = {json.loads((tmp_path / "d" / c.slug / "results.json").read_text())["identity"]["tasks_sha256"]
+             for c in conditions}
+    assert len(tasks) == 1
+    assert (tmp_path / "d" / "degrade.png").read_bytes()[:4] == b"\x89PNG"
+    assert "| dropout 50 %, observation + goal |" in (tmp_path / "d" / "degrade.md").read_text()
+    assert main(["eval", "--ckpt", str(reacher_ckpt), "--data", str(reacher_data), "--seeds", "0,1",
+                 "--episodes", "1", "--dropout", "0.5", "--scope", "both", "--out", str(tmp_path / "e")]) == 0
+    again = json.loads((tmp_path / "e" / "results.json").read_text())
+    assert again["per_seed"] == json.loads((tmp_path / "d" / conditions[1].slug / "results.json")
+                                           .read_text())["per_seed"]  # the same seeds reproduce exactly
+    with pytest.raises(ValueError, match="first condition must be the clean run"):
+        degrade(reacher_ckpt, reacher_data, tmp_path / "x", cfg, conditions=conditions[1:])

@@ -1,5 +1,6 @@
 import subprocess
 import sys
+from pathlib import Path
 
 from torchrl_pcjepa.cli import main
 
@@ -86,3 +87,39 @@ def test_attention_draws_the_rollout_beside_the_view(tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 50_000
     assert main(["attention", "--ckpt", str(ckpt), "--env", "reacher", "--out", str(out)]) == 2
     assert "trained on scene 'tworoom', the env is 'reacher'" in capsys.readouterr().err
+
+
+def test_bad_counts_are_refused_before_anything_is_created(tmp_path, capsys):
+    import pytest
+
+    for argv, named in ((["collect", "tworoom", "--episodes", "0", "--out", str(tmp_path / "d")], "--episodes"),
+                        (["collect", "tworoom", "--episodes", "2", "--workers", "0", "--out", str(tmp_path / "d")],
+                         "--workers"),
+                        (["train", "--model", "point-lewm", "--data", "x", "--out", str(tmp_path / "r"),
+                          "--batch-size", "0"], "--batch-size"),
+                        (["train", "--model", "point-lewm", "--data", "x", "--out", str(tmp_path / "r"),
+                          "--max-steps", "-1"], "--max-steps"),
+                        (["eval", "--data", "x", "--policy", "random", "--episodes", "two"], "--episodes")):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 2 and named in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_eval_output_folders_do_not_collide(tmp_path, capsys, monkeypatch):
+    from torchrl_pcjepa.data.collect import collect
+
+    data = collect("reacher", 2, tmp_path / "reacher", max_steps=30, progress=False)
+    monkeypatch.chdir(tmp_path)
+    assert main(["eval", "--data", str(data.folder), "--policy", "random", "--seeds", "2", "--episodes", "2"]) == 0
+    assert "results in eval/reacher-random" in capsys.readouterr().out
+    assert main(["eval", "--data", str(data.folder), "--seeds", "2", "--episodes", "2"]) == 2
+    assert "--policy mpc needs --ckpt" in capsys.readouterr().err
+    from torchrl_pcjepa.cli import _eval_out, build_parser
+
+    args = build_parser().parse_args(["eval", "--data", "d", "--ckpt", "runs/tworoom/best.json",
+                                      "--dropout", "0.25", "--scope", "both"])
+    assert _eval_out(args) == str(Path("eval") / "tworoom-best-dropout0.25-both")
+    args = build_parser().parse_args(["eval", "--data", "d", "--ckpt", "checkpoints/cube-point-lewm-cpu.json",
+                                      "--planner", "mppi"])
+    assert _eval_out(args) == str(Path("eval") / "cube-point-lewm-cpu-mppi")

@@ -120,3 +120,68 @@ def test_seeds_default_to_the_papers_and_parse_counts_and_lists():
         parse_seeds("11")
     with pytest.raises(ValueError, match="distinct"):
         parse_seeds("1,1")
+
+
+def test_a_replaced_checkpoint_or_dataset_is_not_mixed_into_a_journal(ds, tmp_path):
+    import shutil
+
+    import torch
+
+    cfg = EvalConfig(seeds=(0,), episodes=1)
+    torch.manual_seed(0)
+    card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("reacher")).eval(),
+                            ds.meta.action_mean, ds.meta.action_std)
+    evaluate(ds.folder, cfg, ckpt=card, out=tmp_path / "e", progress=False)
+    torch.manual_seed(1)  # retrained: other weights under the same path, as `pcjepa train --resume` leaves them
+    save_world_model(tmp_path / "m", PointJEPA(tiny_config("reacher")).eval(), ds.meta.action_mean,
+                     ds.meta.action_std)
+    with pytest.raises(ValueError, match="another run .*model weights"):
+        evaluate(ds.folder, cfg, ckpt=card, out=tmp_path / "e", progress=False)
+    # A moved dataset is the same run; a re-collected one under the old path is not.
+    random = EvalConfig(seeds=(0, 1), episodes=3, policy="random")
+    first = evaluate(ds.folder, random, out=tmp_path / "r", progress=False)
+    moved = shutil.copytree(ds.folder, tmp_path / "moved")
+    assert evaluate(moved, random, out=tmp_path / "r", progress=False)["per_seed"] == first["per_seed"]
+    other = collect("reacher", 3, tmp_path / "other", seed=5, max_steps=60, progress=False)
+    shutil.rmtree(moved)
+    shutil.copytree(other.folder, moved)
+    with pytest.raises(ValueError, match="another run .*dataset.*start-goal tasks"):
+        evaluate(moved, random, out=tmp_path / "r", progress=False)
+    assert first["identity"]["tasks_sha256"] != evaluate(moved, random, progress=False)["identity"]["tasks_sha256"]
+
+
+def test_degraded_scans_reproduce_per_episode_and_reach_the_goal_only_in_scope_both(ds):
+    import torch
+
+    from torchrl_pcjepa import make_env
+    from torchrl_pcjepa.evaluate import _reseed_perturbations, perturbed
+
+    states = ds.frames["state"].numpy()
+    td = {"state": torch.from_numpy(states[0]), "goal_state": torch.from_numpy(states[30])}
+
+    def reset(cfg, seed):
+        env = perturbed(make_env("reacher"), cfg)
+        _reseed_perturbations(env, seed)
+        from tensordict import TensorDict
+
+        return env.reset(TensorDict(td, []), set_state=True)
+
+    clean = reset(EvalConfig(), 0)
+    obs = reset(EvalConfig(noise=0.005, dropout=0.25), 3)
+    again = reset(EvalConfig(noise=0.005, dropout=0.25), 3)
+    both = reset(EvalConfig(noise=0.005, dropout=0.25, scope="both"), 3)
+    assert torch.equal(obs["point_cloud"], again["point_cloud"])
+    assert not torch.equal(obs["point_cloud"], reset(EvalConfig(noise=0.005, dropout=0.25), 4)["point_cloud"])
+    hits = lambda c: int((~(c == -1).all(-1)).sum())  # noqa: E731
+    assert hits(obs["point_cloud"]) == round(0.75 * hits(clean["point_cloud"]))
+    assert torch.equal(obs["goal_point_cloud"], clean["goal_point_cloud"])
+    assert hits(both["goal_point_cloud"]) == round(0.75 * hits(clean["goal_point_cloud"]))
+
+
+def test_degradation_settings_are_checked():
+    with pytest.raises(ValueError, match="scope must be one of"):
+        EvalConfig(scope="goal")
+    with pytest.raises(ValueError, match="dropout is the share"):
+        EvalConfig(dropout=1.0)
+    with pytest.raises(ValueError, match="random policy does not look"):
+        EvalConfig(policy="random", noise=0.005)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+from pathlib import Path
 
 
 def _cmd_render(args) -> None:
@@ -83,19 +83,38 @@ def _cmd_train(args) -> None:
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
                 max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
                 monitor_episodes=args.monitor_episodes)
-    print(json.dumps(row, indent=1))
+    out = Path(args.out)
+    signals = ", ".join(f"{k} {row[k]:.3g}" for k in ("val_pred", "open_loop_error", "success") if k in row)
+    print(f"trained to step {row.get('step', '?')}" + (f" ({signals})" if signals else "") +
+          f"; last model {out / 'model.json'}" +
+          (f", best by planning success {out / 'best.json'}" if (out / "best.json").exists() else "") +
+          f"; per-epoch log {out / 'log.jsonl'}")
 
 
 def _cmd_eval(args) -> None:
     from torchrl_pcjepa.evaluate import EvalConfig, evaluate, parse_seeds
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner,
-                     policy=args.policy, budget=args.budget)
+                     policy=args.policy, budget=args.budget, noise=args.noise, dropout=args.dropout,
+                     scope=args.scope)
+    if cfg.policy == "mpc" and args.ckpt is None:
+        raise ValueError("--policy mpc needs --ckpt (a model.json); --policy random needs none")
+    args.out = args.out or _eval_out(args)
     s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers)
     solve = f", mean solve {s['solve_seconds_mean']:.2f} s" if s["solve_seconds_mean"] else ""
     print(f"{s['scene']} {args.policy if args.policy == 'random' else args.planner}: success "
           f"{s['mean']:.1f} ± {s['sd']:.1f} % over {len(cfg.seeds)} seeds × {args.episodes} episodes{solve} "
           f"({s['solved_at_start_percent']:.1f} % of the pairs start solved); results in {args.out}")
+
+
+def _cmd_degrade(args) -> None:
+    from torchrl_pcjepa.analysis.degrade import degrade, format_degrade_table
+    from torchrl_pcjepa.evaluate import EvalConfig, parse_seeds
+
+    cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner)
+    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers)
+    print((Path(args.out) / "degrade.md").read_text(), end="")
+    print(f"wrote degrade.md, degrade.csv and degrade.png to {args.out} (one eval folder per condition)")
 
 
 def _cmd_probe(args) -> None:
@@ -138,101 +157,170 @@ def _bytes_per_frame(ds) -> float:
     return size / ds.meta.capacity
 
 
+def _at_least(low: int):
+    """An argparse type: a whole number of at least ``low``, refused before anything runs."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if n < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {n}")
+        return n
+    return parse
+
+
+COUNT, NATURAL = _at_least(1), _at_least(0)
+
+
+def _eval_out(args) -> str:
+    """A default output folder per model, planner, policy and degradation, so that runs do not collide."""
+    if args.policy == "random":
+        from torchrl_pcjepa.data.dataset import open_dataset
+
+        name = f"{open_dataset(args.data).scene}-random"
+    else:
+        ckpt = Path(args.ckpt)
+        name = f"{ckpt.parent.name}-{ckpt.stem}" if ckpt.stem in ("model", "best") else ckpt.stem
+        name += "" if args.planner == "ours" else f"-{args.planner}"
+    degraded = [f"noise{args.noise:g}"] * bool(args.noise) + [f"dropout{args.dropout:g}"] * bool(args.dropout)
+    if degraded:
+        name += "-" + "-".join(degraded) + ("-both" if args.scope == "both" else "")
+    return str(Path("eval") / name)
+
+
+class _ShowDefaults(argparse.ArgumentDefaultsHelpFormatter):
+    """Help lines end with their default, except where there is none to show (required options,
+    switches, and options whose help says what None means)."""
+
+    def _get_help_string(self, action):
+        if action.required or action.default in (None, False) or action.help is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``pcjepa`` (exposed for tests and documentation)."""
-    p = argparse.ArgumentParser(prog="pcjepa", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    p = argparse.ArgumentParser(
+        prog="pcjepa", description="JEPA world models that plan from point-cloud scans: scenes, datasets, "
+        "training, latent-MPC evaluation and analysis. `pcjepa COMMAND --help` lists a command's options.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("render", help="draw scans of scenes beside their simulator view (PNG)")
+    def command(name: str, **kwargs) -> argparse.ArgumentParser:
+        return sub.add_parser(name, formatter_class=_ShowDefaults, **kwargs)
+
+    r = command("render", help="draw scans of scenes beside their simulator view (PNG)")
     r.add_argument("envs", nargs="+", help="scene names (tworoom, pusht, reacher, cube)")
-    r.add_argument("--out", default="scan.png")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--steps", type=int, default=10, help="random steps before the scan")
+    r.add_argument("--out", default="scan.png", help="PNG to write")
+    r.add_argument("--seed", type=NATURAL, default=0, help="env seed")
+    r.add_argument("--steps", type=NATURAL, default=10, help="random steps before the scan")
     r.set_defaults(func=_cmd_render)
 
-    s = sub.add_parser("stats", help="ground share, moving returns and misses per frame")
+    s = command("stats", help="ground share, moving returns and misses per frame")
     s.add_argument("target", help="a scene name, 'all', or a dataset folder")
-    s.add_argument("--frames", type=int, default=300, help="frames to scan (up to, for a dataset)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=COUNT, default=300, help="frames to scan (up to, for a dataset)")
+    s.add_argument("--seed", type=NATURAL, default=0, help="seed of the random frames")
     s.set_defaults(func=_cmd_stats)
 
-    c = sub.add_parser("collect", help="record episodes of a scene's data policy into a dataset folder")
-    c.add_argument("env")
-    c.add_argument("--episodes", type=int, required=True)
-    c.add_argument("--out", required=True)
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--workers", type=int, default=2, help="processes (MuJoCo ray casting holds the GIL)")
-    c.add_argument("--max-steps", type=int, default=None, help="episode cap (default: the scene's)")
+    c = command("collect", help="record episodes of a scene's data policy into a dataset folder")
+    c.add_argument("env", help="scene: tworoom, pusht, reacher or cube")
+    c.add_argument("--episodes", type=COUNT, required=True, help="episodes to record (a rerun adds the missing ones)")
+    c.add_argument("--out", required=True, help="dataset folder")
+    c.add_argument("--seed", type=NATURAL, default=0, help="episode i is seeded by seed and i")
+    c.add_argument("--workers", type=COUNT, default=2, help="processes (MuJoCo ray casting holds the GIL)")
+    c.add_argument("--max-steps", type=COUNT, default=None, help="episode cap (None: the scene's)")
     c.set_defaults(func=_cmd_collect)
 
-    rs = sub.add_parser("resense", help="cast the sensor on every recorded state of a dataset or HDF5 file")
+    rs = command("resense", help="cast the sensor on every recorded state of a dataset or HDF5 file")
     rs.add_argument("input", help="a dataset folder or a stable-worldmodel HDF5 file")
-    rs.add_argument("--env", required=True)
-    rs.add_argument("--out", required=True)
-    rs.add_argument("--workers", type=int, default=2)
+    rs.add_argument("--env", required=True, help="scene whose sensor re-casts the scans")
+    rs.add_argument("--out", required=True, help="dataset folder to write")
+    rs.add_argument("--workers", type=COUNT, default=2, help="processes")
     rs.set_defaults(func=_cmd_resense)
 
-    t = sub.add_parser("train", help="train Point-LeWM or Point-Delta-JEPA on a dataset folder "
+    t = command("train", help="train Point-LeWM or Point-Delta-JEPA on a dataset folder "
                                      "(under torchrun for several processes)")
-    t.add_argument("--model", choices=["point-lewm", "point-delta-jepa"], required=True)
-    t.add_argument("--data", required=True)
+    t.add_argument("--model", choices=["point-lewm", "point-delta-jepa"], required=True,
+                   help="SIGReg (LeWM) or action-reconstruction (Delta-JEPA) objective")
+    t.add_argument("--data", required=True, help="dataset folder (pcjepa collect or resense)")
     t.add_argument("--out", required=True, help="run folder: model.json/.safetensors, trainer.pt, log")
-    t.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    t.add_argument("--preset", choices=["cpu", "paper"], default="cpu",
+                   help="model and training sizes: the paper's, or a small one that trains on CPUs")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
-    t.add_argument("--device", default=None)
+    t.add_argument("--device", default=None, help="torch device (None: cuda when available, else cpu)")
     t.add_argument("--init-from", dest="init_from", default=None,
                    help="model.json to start from (fresh optimiser and schedule)")
-    t.add_argument("--epochs", type=int)
-    t.add_argument("--schedule-epochs", dest="schedule_epochs", type=int,
+    t.add_argument("--epochs", type=COUNT, help="epochs to run (None: the preset's)")
+    t.add_argument("--schedule-epochs", dest="schedule_epochs", type=COUNT,
                    help="length of the cosine schedule in epochs (default: --epochs)")
-    t.add_argument("--precision", choices=["bf16", "fp32"])
-    t.add_argument("--monitor-pairs", dest="monitor_pairs", type=int, default=16,
+    t.add_argument("--precision", choices=["bf16", "fp32"],
+                   help="autocast of the training step (None: the preset's; CPUs without bf16 units are slower in bf16)")
+    t.add_argument("--monitor-pairs", dest="monitor_pairs", type=NATURAL, default=16,
                    help="validation pairs for the per-epoch planning signals (0: none)")
-    t.add_argument("--monitor-episodes", dest="monitor_episodes", type=int, default=8,
+    t.add_argument("--monitor-episodes", dest="monitor_episodes", type=NATURAL, default=8,
                    help="of them, protocol episodes run in the simulator each epoch to pick best.json")
-    t.add_argument("--batch-size", dest="batch_size", type=int)
-    t.add_argument("--lr", type=float)
-    t.add_argument("--steps-per-epoch", dest="steps_per_epoch", type=int)
-    t.add_argument("--seed", type=int)
-    t.add_argument("--max-steps", type=int, default=None, help="stop early (the schedule is unchanged)")
+    t.add_argument("--batch-size", dest="batch_size", type=COUNT, help="windows per step (None: the preset's)")
+    t.add_argument("--lr", type=float, help="peak learning rate (None: the preset's)")
+    t.add_argument("--steps-per-epoch", dest="steps_per_epoch", type=COUNT,
+                   help="optimiser steps per epoch (None: one pass over the training windows)")
+    t.add_argument("--seed", type=NATURAL, help="seed of the initialisation and the window draws (None: the preset's)")
+    t.add_argument("--max-steps", type=COUNT, default=None,
+                   help="stop after this many steps in all, keeping the learning-rate schedule of --epochs")
     t.set_defaults(func=_cmd_train)
 
-    e = sub.add_parser("eval", help="success rates on the paper's start-goal protocol")
+    e = command("eval", help="success rates on the paper's start-goal protocol")
     e.add_argument("--data", required=True, help="dataset folder the start and goal frames come from")
     e.add_argument("--ckpt", help="model.json of a trained world model (not needed for --policy random)")
-    e.add_argument("--policy", choices=["mpc", "random"], default="mpc")
-    e.add_argument("--planner", choices=["ours", "torchrl-cem", "mppi"], default="ours")
+    e.add_argument("--policy", choices=["mpc", "random"], default="mpc",
+                   help="latent MPC with --ckpt, or uniform random actions (the baseline)")
+    e.add_argument("--planner", choices=["ours", "torchrl-cem", "mppi"], default="ours",
+                   help="our CEM, TorchRL's CEMPlanner or its MPPIPlanner, all on the paper's settings")
     e.add_argument("--seeds", default="10", help="a count N (the first N of the paper's seeds 1, 25, 35, "
                    "36, 40, 42, 65, 80, 83, 99) or an explicit comma-separated list")
-    e.add_argument("--episodes", type=int, default=50)
-    e.add_argument("--budget", type=int, default=50, help="env steps per episode")
-    e.add_argument("--workers", type=int, default=1)
-    e.add_argument("--out", default="eval")
+    e.add_argument("--episodes", type=COUNT, default=50, help="start-goal pairs per seed")
+    e.add_argument("--budget", type=COUNT, default=50, help="env steps per episode")
+    e.add_argument("--workers", type=COUNT, default=1, help="processes, each running whole episodes")
+    e.add_argument("--out", default=None, help="output folder (None: eval/ and a name from the model or policy)")
+    e.add_argument("--noise", type=float, default=0.0,
+                   help="range noise, a fraction of the frame's extent (paper: 0.0025, 0.005)")
+    e.add_argument("--dropout", type=float, default=0.0, help="share of returns turned into misses (paper: 0.25, 0.5)")
+    e.add_argument("--scope", choices=("obs", "both"), default="obs",
+                   help="degrade the observed scans only, or the goal scan too")
     e.set_defaults(func=_cmd_eval)
 
-    pr = sub.add_parser("probe", help="ridge and MLP probes from a model's latent to privileged state")
+    dg = command("degrade", help="the sensor-degradation sweep (paper Table 3) on the same lists")
+    dg.add_argument("--ckpt", required=True, help="model.json of a trained world model")
+    dg.add_argument("--data", required=True, help="dataset folder the start and goal frames come from")
+    dg.add_argument("--planner", choices=("ours", "torchrl-cem", "mppi"), default="ours", help="as for pcjepa eval")
+    dg.add_argument("--seeds", default="10", help="as for pcjepa eval")
+    dg.add_argument("--episodes", type=COUNT, default=50, help="start-goal pairs per seed")
+    dg.add_argument("--workers", type=COUNT, default=1, help="processes, each running whole episodes")
+    dg.add_argument("--out", default="degrade", help="folder for the table, the plot and one eval per condition")
+    dg.set_defaults(func=_cmd_degrade)
+
+    pr = command("probe", help="ridge and MLP probes from a model's latent to privileged state")
     pr.add_argument("--ckpt", required=True, help="model.json of a trained world model")
     pr.add_argument("--data", required=True, help="dataset folder of the model's scene")
     pr.add_argument("--out", default="probe", help="folder for probe.md/.csv/.png and the latent cache")
-    pr.add_argument("--every", type=int, default=10, help="probe every N-th frame of each episode")
-    pr.add_argument("--seed", type=int, default=0, help="episode split and MLP initialisation")
-    pr.add_argument("--batch-size", dest="batch_size", type=int, default=64, help="clouds per encoder call")
-    pr.add_argument("--mlp-epochs", dest="mlp_epochs", type=int, default=200,
+    pr.add_argument("--every", type=COUNT, default=10, help="probe every N-th frame of each episode")
+    pr.add_argument("--seed", type=NATURAL, default=0, help="episode split and MLP initialisation")
+    pr.add_argument("--batch-size", dest="batch_size", type=COUNT, default=64, help="clouds per encoder call")
+    pr.add_argument("--mlp-epochs", dest="mlp_epochs", type=COUNT, default=200,
                     help="most epochs of each MLP probe (the cosine schedule's length; early stopping)")
     pr.add_argument("--device", default="cpu")
     pr.set_defaults(func=_cmd_probe)
 
-    at = sub.add_parser("attention", help="CLS attention rollout drawn on a scan beside the simulator view")
+    at = command("attention", help="CLS attention rollout drawn on a scan beside the simulator view")
     at.add_argument("--ckpt", required=True, help="model.json of a trained world model")
     at.add_argument("--env", default=None, help="scene to scan (default: the checkpoint's)")
     at.add_argument("--out", default="attn.png")
-    at.add_argument("--seed", type=int, default=0, help="env seed: which start state is scanned")
+    at.add_argument("--seed", type=NATURAL, default=0, help="env seed: which start state is scanned")
     at.set_defaults(func=_cmd_attention)
 
-    cp = sub.add_parser("compare", help="paired t-test and TOST of two pcjepa eval outputs on the same lists")
+    cp = command("compare", help="paired t-test and TOST of two pcjepa eval outputs on the same lists")
     cp.add_argument("a", help="an eval output folder (or its results.json)")
     cp.add_argument("b", help="another one, evaluated on the same start-goal lists")
-    cp.add_argument("--margin", type=float, default=10.0, help="TOST equivalence margin in points")
+    cp.add_argument("--margin", type=float, default=10.0, help="TOST equivalence margin in points (positive)")
     cp.set_defaults(func=_cmd_compare)
     return p
 

@@ -7,13 +7,20 @@ An episode starts from the start state, runs for a budget of 50 env steps (block
 replanning every 5 blocks) and succeeds when the env reports ``terminated`` at any step. Each
 episode is seeded by its own number, so its outcome depends neither on the worker that runs it nor
 on the episodes before it; with an output folder every finished episode is journaled there, and a
-run that was killed resumes where it stopped.
+run that was killed resumes where it stopped. A journal is identified by content (the SHA-256 of the
+model's weights and card, of the dataset's ``meta.json`` and of the task list), so a checkpoint or
+dataset replaced under the same path is refused instead of mixed in.
+
+Sensor degradations (paper Table 3) apply :class:`~torchrl_pcjepa.transforms.RangeNoise` and
+:class:`~torchrl_pcjepa.transforms.ReturnDropout` to the observed clouds, or to the observed and the
+goal clouds (``scope="both"``), reseeded by each episode's number so a degraded run reproduces.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import csv
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -28,7 +35,7 @@ from tqdm.auto import tqdm
 from torchrl_pcjepa.data.dataset import open_dataset
 
 __all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
-           "mpc_policy", "play_episode"]
+           "mpc_policy", "play_episode", "perturbed", "run_identity"]
 
 PAPER_SEEDS = (1, 25, 35, 36, 40, 42, 65, 80, 83, 99)
 
@@ -47,9 +54,17 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
+SCOPES = ("obs", "both")
+
+
 @dataclass
 class EvalConfig:
-    """SPEC §8 defaults: the paper's ten seeds, 50 episodes each."""
+    """SPEC §8 defaults: the paper's ten seeds, 50 episodes each, clean scans.
+
+    ``noise`` (range noise as a fraction of the frame's extent, paper 0.0025 and 0.005) and
+    ``dropout`` (the share of returns turned into misses, paper 0.25 and 0.5) degrade the observed
+    clouds, and with ``scope="both"`` the goal cloud too.
+    """
 
     seeds: tuple[int, ...] = PAPER_SEEDS
     episodes: int = 50
@@ -58,6 +73,63 @@ class EvalConfig:
     planner: str = "ours"
     policy: str = "mpc"  # or "random"
     receding: int = 5
+    noise: float = 0.0
+    dropout: float = 0.0
+    scope: str = "obs"
+
+    def __post_init__(self) -> None:
+        if self.scope not in SCOPES:
+            raise ValueError(f"scope must be one of {SCOPES}, got {self.scope!r}")
+        if not 0 <= self.noise < 1:
+            raise ValueError(f"noise is a fraction of the frame's extent in [0, 1), got {self.noise}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout is the share of returns dropped, in [0, 1), got {self.dropout}")
+        if self.policy == "random" and (self.noise or self.dropout):
+            raise ValueError("the random policy does not look at the scans: degrading them changes nothing")
+
+
+def perturbed(env, cfg: EvalConfig):
+    """``env`` with ``cfg``'s degradations on its clouds (``env`` itself when there are none)."""
+    from torchrl.envs import Compose, TransformedEnv
+
+    from torchrl_pcjepa.transforms import RangeNoise, ReturnDropout
+
+    keys = ["point_cloud"] + (["goal_point_cloud"] if cfg.scope == "both" else [])
+    parts = ([RangeNoise(cfg.noise, keys)] if cfg.noise else []) + \
+        ([ReturnDropout(cfg.dropout, keys)] if cfg.dropout else [])
+    return TransformedEnv(env, Compose(*parts)) if parts else env
+
+
+def _reseed_perturbations(env, seed: int) -> None:
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_pcjepa.transforms import CloudPerturbation
+
+    while isinstance(env, TransformedEnv):
+        for t in env.transform.modules():  # a Compose and its parts, or the one transform
+            if isinstance(t, CloudPerturbation):
+                t.reseed(seed)
+        env = env.base_env
+
+
+def _sha256_file(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def run_identity(ds, tasks, ckpt=None) -> dict:
+    """What a run is, by content: SHA-256 of the dataset's ``meta.json``, of the task list
+    (seed, episode number, start and goal states) and, for a model, of its card and weights."""
+    h = hashlib.sha256()
+    for seed, start, goal, number in tasks:
+        h.update(np.asarray([seed, number], np.int64).tobytes())
+        h.update(np.ascontiguousarray(start, np.float64).tobytes())
+        h.update(np.ascontiguousarray(goal, np.float64).tobytes())
+    ident = {"dataset_meta_sha256": _sha256_file(Path(ds.folder) / "meta.json"), "tasks_sha256": h.hexdigest()}
+    if ckpt is not None:
+        card = Path(ckpt).with_suffix(".json")
+        ident["card_sha256"] = _sha256_file(card)
+        ident["weights_sha256"] = _sha256_file(card.with_name(json.loads(card.read_text())["weights"]))
+    return ident
 
 
 def start_goal_pairs(ds, seed: int, episodes: int, offset: int = 25) -> np.ndarray:
@@ -82,11 +154,11 @@ def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig):
 
 
 def _setup(ckpt, scene: str, cfg: EvalConfig):
-    key = (ckpt, scene, cfg.planner, cfg.policy)
+    key = (ckpt, scene, cfg.planner, cfg.policy, cfg.noise, cfg.dropout, cfg.scope)
     if key not in _WORKER:
         from torchrl_pcjepa.env import make_env
 
-        env = make_env(scene, max_episode_steps=10 * cfg.budget)
+        env = perturbed(make_env(scene, max_episode_steps=10 * cfg.budget), cfg)
         if cfg.policy == "random":
             _WORKER[key] = (env, None)
         else:
@@ -102,6 +174,7 @@ def play_episode(env, policy, cfg: EvalConfig, start: np.ndarray, goal: np.ndarr
     """One protocol episode on ``env`` with ``policy`` (None: uniform random actions)."""
     td = TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)}, [])
     torch.manual_seed(seed)
+    _reseed_perturbations(env, seed)
     if policy is None:
         td = env.reset(td, set_state=True)
         rng = np.random.default_rng(seed)
@@ -153,9 +226,11 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     for seed in cfg.seeds:
         for e, (s, g) in enumerate(start_goal_pairs(ds, seed, cfg.episodes, cfg.goal_offset)):
             tasks.append((seed, ds.frames["state"][s].numpy(), ds.frames["state"][g].numpy(), 1000 * seed + e))
+    identity = run_identity(ds, tasks, ckpt)
     journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
         "scene": ds.scene, "data": str(Path(data).resolve()),
-        "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg)})))
+        "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg),
+        "identity": identity})))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo),
@@ -185,7 +260,8 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
 
     scene = make_scene(ds.scene)
     solved = 100 * float(np.mean([scene.success(t[1], t[2]) for t in tasks]))
-    summary = {"scene": ds.scene, "checkpoint": ckpt, "config": asdict(cfg), "seeds": list(cfg.seeds),
+    summary = {"scene": ds.scene, "checkpoint": ckpt, "data": str(Path(data).resolve()), "identity": identity,
+               "config": asdict(cfg), "seeds": list(cfg.seeds),
                "solved_at_start_percent": solved, "per_seed": rates,
                "mean": float(np.mean(rates)), "sd": float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
                "episodes": len(tasks), "solve_seconds_mean": float(np.mean(times)) if times else None}
@@ -196,7 +272,10 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
 
 class _Journal:
     """``episodes.jsonl``: the run's identity on the first line, then one line per finished episode,
-    flushed to disk as it comes; a line cut short by a kill is dropped on resume."""
+    flushed to disk as it comes; a line cut short by a kill is dropped on resume.
+
+    A journal resumes only a run with the same content identity and configuration; the paths it
+    records are for people (a dataset or checkpoint moved elsewhere still resumes)."""
 
     def __init__(self, out: Path, header: dict) -> None:
         out.mkdir(parents=True, exist_ok=True)
@@ -207,8 +286,8 @@ class _Journal:
             lines = raw[:whole].decode().splitlines()
             if lines:
                 theirs = json.loads(lines[0])
-                if theirs != header:
-                    diff = sorted(k for k in header if theirs.get(k) != header[k])
+                diff = _differences(theirs, header)
+                if diff:
                     raise ValueError(f"{out} holds an evaluation of another run (different "
                                      f"{', '.join(diff)}); use another --out or delete {self.path}")
                 for line in lines[1:]:
@@ -227,6 +306,16 @@ class _Journal:
             f.write(json.dumps(record) + "\n")
             f.flush()
             os.fsync(f.fileno())
+
+
+def _differences(theirs: dict, ours: dict) -> list[str]:
+    """What makes two journal headers different runs: the scene, the configuration and every
+    content hash (a journal without hashes predates them and cannot prove it is the same run)."""
+    diff = [k for k in ("scene", "config") if theirs.get(k) != ours.get(k)]
+    mine, other = ours["identity"], theirs.get("identity") or {}
+    names = {"weights_sha256": "model weights", "card_sha256": "model card",
+             "dataset_meta_sha256": "dataset", "tasks_sha256": "start-goal tasks"}
+    return diff + [names[k] for k in mine if other.get(k) != mine[k]]
 
 
 def _write(out: Path, summary: dict) -> None:

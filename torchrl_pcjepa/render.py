@@ -115,13 +115,14 @@ def save_strip(path, clouds: list[np.ndarray], sensor, ground_geoms, title: str 
 def save_episode_png(path, start: np.ndarray, goal: np.ndarray, executed: list[np.ndarray], sensor,
                      ground_geoms, distances, radius: float, steps_per_scan: int = 5, title: str = "",
                      unit: str = "m", goal_points: np.ndarray | None = None,
-                     entity_points: list[np.ndarray] | None = None) -> None:
+                     entity_points: list[np.ndarray] | None = None, distance_every: int = 1) -> None:
     """An episode at a glance: the start and goal scans, the scans after each executed block (moving
     entities in red), and the distance to the goal at every env step against the success radius.
 
     ``goal_points`` (k, 3) world positions of the goal's target (e.g. where the cube should end up)
     are marked in every panel; ``entity_points``, one (k, 3) array per scan (start, goal, then each
-    executed scan), mark where the target entity is in that scan.
+    executed scan), mark where the target entity is in that scan. ``distances`` are taken every
+    ``distance_every`` env steps from step 0.
     """
     from matplotlib.ticker import MaxNLocator
 
@@ -148,11 +149,12 @@ def save_episode_png(path, start: np.ndarray, goal: np.ndarray, executed: list[n
         ax.set_axis_off()
     ax = fig.add_subplot(rows, 1, rows)
     d = np.asarray(distances, dtype=float)
-    ax.plot(np.arange(len(d)), d, marker=".", color="k", label="distance to the goal")
+    steps = distance_every * np.arange(len(d))
+    ax.plot(steps, d, marker=".", color="k", label="distance to the goal")
     ax.axhline(radius, color="tab:green", ls="--", label=f"success radius {radius:g} {unit}")
     hit = np.flatnonzero(d <= radius)
     if hit.size:
-        ax.axvline(hit[0], color="tab:green", alpha=0.4, label=f"success at step {hit[0]}")
+        ax.axvline(steps[hit[0]], color="tab:green", alpha=0.4, label=f"within the radius at step {steps[hit[0]]}")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("env step")
     ax.set_ylabel(f"distance ({unit})")

@@ -14,7 +14,7 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_pcjepa.sensor import SENTINEL
 
-__all__ = ["RangeNoise", "ReturnDropout", "valid_mask"]
+__all__ = ["CloudPerturbation", "RangeNoise", "ReturnDropout", "valid_mask"]
 
 
 def valid_mask(cloud: torch.Tensor) -> torch.Tensor:
@@ -22,12 +22,19 @@ def valid_mask(cloud: torch.Tensor) -> torch.Tensor:
     return ~(cloud == SENTINEL).all(-1)
 
 
-class _CloudPerturbation(Transform):
+class CloudPerturbation(Transform):
+    """The base of the cloud degradations: its own generator, goal clouds held per episode."""
+
     def __init__(self, in_keys=("point_cloud",), seed: int = 0) -> None:
         keys = list(in_keys)
         super().__init__(in_keys=keys, out_keys=keys)
         self.generator = torch.Generator().manual_seed(seed)
         self._held: dict = {}
+
+    def reseed(self, seed: int) -> None:
+        """Restart the generator (an evaluation reseeds it per episode, so outcomes do not depend
+        on the episodes a worker ran before)."""
+        self.generator.manual_seed(seed)
 
     def perturb(self, cloud: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -66,7 +73,7 @@ class _CloudPerturbation(Transform):
         return tensordict_reset
 
 
-class RangeNoise(_CloudPerturbation):
+class RangeNoise(CloudPerturbation):
     """Along-ray Gaussian range noise, σ = ``fraction`` × the frame's valid-point bounding-box diagonal.
 
     Args:
@@ -101,7 +108,7 @@ class RangeNoise(_CloudPerturbation):
         return torch.where(valid[..., None], cloud * scale[..., None], cloud)
 
 
-class ReturnDropout(_CloudPerturbation):
+class ReturnDropout(CloudPerturbation):
     """Turn a ``fraction`` of each frame's returns into misses (the sentinel), chosen uniformly.
 
     Examples:

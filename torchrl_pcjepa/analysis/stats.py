@@ -121,17 +121,19 @@ def check_same_lists(a: dict, b: dict) -> None:
     """Refuse two evaluations whose start–goal lists differ, naming every setting that differs.
 
     The lists are fixed by the scene, the dataset, the seeds, the episodes per seed and the goal
-    offset; the share of pairs already solved at the start is compared too, as a fingerprint of the
-    lists themselves (it differs when a dataset was re-collected under the same path).
+    offset; outputs that record the content hash of their task list (``identity.tasks_sha256``) are
+    compared by it, so a dataset re-collected under the same path is caught; for older outputs the
+    share of pairs already solved at the start serves as a fingerprint of the lists.
     """
     def settings(r):
         c = r["config"]
         return {"scene": r["scene"], "seeds": sorted(r["seeds"]), "episodes per seed": c.get("episodes"),
                 "goal offset": c.get("goal_offset"), "dataset": r["data"],
-                "share of pairs solved at the start": r.get("solved_at_start_percent")}
+                "share of pairs solved at the start": r.get("solved_at_start_percent"),
+                "task list (SHA-256)": (r.get("identity") or {}).get("tasks_sha256")}
 
     sa, sb = settings(a), settings(b)
-    unknown = ("dataset", "share of pairs solved at the start")  # older outputs may not record them
+    unknown = ("dataset", "share of pairs solved at the start", "task list (SHA-256)")  # older outputs lack them
     diff = [f"{k}: {sa[k]} vs {sb[k]}" for k in sa
             if sa[k] != sb[k] and not (k in unknown and None in (sa[k], sb[k]))]
     if diff:

@@ -220,8 +220,10 @@ def mpc_env(env, policy: LatentMPC) -> TransformedEnv:
     """The real env (one env or a batch) with everything ``policy`` reads: block execution, episode
     starts, the latent window, the goal latent and the policy's plan."""
     jepa = policy.jepa
+    # Kept nested: a TransformedEnv given here (sensor degradations, say) stays the real env the
+    # planner's parts sit on.
     return TransformedEnv(env, Compose(MultiAction(reward_aggregation="sum"), InitTracker(), LatentHistory(jepa),
-                                       GoalCloudToLatent(jepa), policy.make_tensordict_primer()))
+                                       GoalCloudToLatent(jepa), policy.make_tensordict_primer()), auto_unwrap=False)
 
 
 def make_planner(kind: str, env: LatentEnv, cfg: CEMConfig | None = None, seed: int | None = None,
