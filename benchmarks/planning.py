@@ -4,8 +4,9 @@ The paper-size predictor (random weights, with random AdaLN conditioning: an unt
 ignores its actions, which would make every plan cost the same) and the CPU-size Cube model this
 project ships (a CPU-size one with random weights where the shipped card no longer loads);
 batches of 1 and 8 environments; a history of 1 latent (an episode's first solve) and of 3 (every
-later one). Medians over repeats in one run, and the terminal cost (under fp32) of
-our default bf16 plan against the fp32 plan of the same seed.
+later one). Medians over repeats in one run, with the default precision ("auto": bf16 where the
+CPU or GPU has fast bf16 units, fp32 elsewhere, printed first), and the terminal cost (under fp32)
+of the bf16 plan against the fp32 plan of the same seed.
 
     python benchmarks/planning.py [--repeats 3] [--iterations 30]
 """
@@ -21,6 +22,7 @@ import torch
 from timing import median_seconds
 from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model, preset
 from torchrl_pcjepa.planning import CEMConfig, LatentEnv, make_planner
+from torchrl_pcjepa.planning.cem import fast_bf16
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "cube-point-lewm-cpu.json"
 
@@ -63,10 +65,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=30)
     args = ap.parse_args()
+    print(f"default precision on this CPU: {'bf16' if fast_bf16('cpu') else 'fp32'} (fast bf16 units: "
+          f"{fast_bf16('cpu')})")
     print("| predictor | batch | history | ours s/solve | TorchRL CEMPlanner s/solve | ratio "
           "| terminal cost, bf16 / fp32 plan |")
     print("|---|---|---|---|---|---|---|")
     cfg = CEMConfig(iterations=args.iterations)
+    bf16_cfg = CEMConfig(iterations=args.iterations, precision="bf16")
     fp32_cfg = CEMConfig(iterations=args.iterations, precision="fp32")
     for name, env in _models():
         for batch in (1, 8):
@@ -80,7 +85,7 @@ def main() -> None:
                 fp32 = make_planner("ours", env, fp32_cfg, seed=0)
                 tdb = td.unsqueeze(0) if batch == 1 else td
                 shape = (batch, 1, cfg.horizon, -1)
-                plan16 = make_planner("ours", env, cfg, seed=0)(td.clone())["plan"].reshape(shape)
+                plan16 = make_planner("ours", env, bf16_cfg, seed=0)(td.clone())["plan"].reshape(shape)
                 plan32 = fp32(td.clone())["plan"].reshape(shape)
                 c16 = fp32.terminal_cost(tdb, plan16).mean()
                 c32 = fp32.terminal_cost(tdb, plan32).mean()

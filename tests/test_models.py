@@ -253,3 +253,15 @@ def test_cards_that_cannot_be_honoured_are_refused(tmp_path):
     weights.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="SHA-256"):
         load_world_model(card)
+
+
+def test_weights_and_card_are_written_with_the_same_permissions(tmp_path):
+    import os
+    import stat
+
+    card = save_world_model(tmp_path / "m", PointJEPA(tiny("tworoom")), [0.0, 0.0], [1.0, 1.0])
+    mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
+    umask = os.umask(0)
+    os.umask(umask)
+    assert mode(card) == mode(card.with_suffix(".safetensors")) == 0o666 & ~umask
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.safetensors"]  # no temporaries left

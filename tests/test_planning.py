@@ -189,3 +189,17 @@ def test_plans_and_latent_steps_equal_those_recorded_before_the_planning_refacto
         torch.manual_seed(0)
         torch.testing.assert_close(stock(td.clone())["action"], ref[f"torchrl-cem.h{n}.action"], atol=1e-5,
                                    rtol=1e-5)
+
+
+def test_auto_precision_plans_in_bf16_only_where_bf16_is_fast(latent_env, monkeypatch):
+    import torchrl_pcjepa.planning.cem as cem
+
+    assert CEMConfig().precision == "auto" and not cem.fast_bf16("meta")
+    for fast, expect in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(cem, "fast_bf16", lambda device, fast=fast: fast)
+        planner = make_planner("ours", latent_env, CEMConfig(samples=32, iterations=1, top_k=6))
+        assert planner.precision == expect
+        dtype = next(planner._rollout_model.parameters()).dtype
+        assert dtype == (torch.bfloat16 if fast else torch.float32)
+    with pytest.raises(ValueError, match="'bf16', 'fp32' or 'auto'"):
+        make_planner("ours", latent_env, CEMConfig(precision="fp16"))

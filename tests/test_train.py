@@ -56,10 +56,15 @@ def test_resume_continues_exactly_where_the_checkpoint_left(reacher_ds, tmp_path
     train(_cfg(), reacher_ds.folder, tmp_path / "cut", max_steps=3, **kw)
     with pytest.raises(FileExistsError, match="--resume"):
         train(_cfg(), reacher_ds.folder, tmp_path / "cut", **kw)
+    log = tmp_path / "cut" / "log.jsonl"
+    # Killed after logging a step its checkpoint never saved, then mid-way through the next line.
+    log.write_text(log.read_text() + json.dumps({"step": 4, "epoch": 99}) + "\n" + '{"step": 5, "ep')
     train(_cfg(), reacher_ds.folder, tmp_path / "cut", resume=True, **kw)
     a = torch.load(tmp_path / "whole" / "trainer.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+    steps = lambda run: [json.loads(x)["step"] for x in (tmp_path / run / "log.jsonl").read_text().splitlines()]  # noqa: E731
+    assert steps("cut") == steps("whole") and 99 not in [json.loads(x)["epoch"] for x in log.read_text().splitlines()]
 
 
 def test_a_dataset_of_another_scene_is_refused(reacher_ds, tmp_path):

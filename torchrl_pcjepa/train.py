@@ -28,6 +28,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
+from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.data.windows import TrainingWindows
 from torchrl_pcjepa.data.windows import split_episodes
@@ -198,6 +199,8 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
     log_path = out / "log.jsonl"
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        if log_path.exists():
+            _drop_rows_after(log_path, step)
     stop = min(total, max_steps) if max_steps else total
     bar = tqdm(total=stop, initial=step, desc=f"training {cfg.model} on {cfg.scene}",
                disable=not progress or rank != 0)
@@ -276,12 +279,24 @@ def _planning(row: dict) -> dict:
     return {k: row[k] for k in keys if k in row}
 
 
+def _drop_rows_after(log_path: Path, step: int) -> None:
+    """Keep the log rows of steps the run resumes from (a kill between a log write and its
+    checkpoint would otherwise leave those steps twice) and drop a line cut short by a kill."""
+    kept = []
+    for line in log_path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if row.get("step", 0) <= step:
+            kept.append(line + "\n")
+    atomic_write(log_path, lambda tmp: tmp.write_text("".join(kept)))
+
+
 def _checkpoint(out, model, calib, opt, sched, rngs, ds, cfg, step, best) -> None:
     save_world_model(out / "model", calib, ds.meta.action_mean, ds.meta.action_std,
                      step=step, dataset=str(ds.folder))
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "rngs": rngs, "encoder_calls": int(model.encoder.calls), "step": step,
              "config": cfg.to_dict(), "best": None if best is None else list(best)}
-    tmp = out / "trainer.pt.tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, out / "trainer.pt")
+    atomic_write(out / "trainer.pt", lambda tmp: torch.save(state, tmp))

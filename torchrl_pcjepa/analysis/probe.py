@@ -22,7 +22,6 @@ import csv
 import hashlib
 import json
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -31,6 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 from tqdm.auto import tqdm
+
+from torchrl_pcjepa.atomic import atomic_write
 
 __all__ = ["Property", "PROPERTIES", "property_values", "probe_rows", "episode_splits", "RidgeProbe",
            "fit_ridge", "MLPProbe", "fit_mlp", "r2_score", "ProbeResult", "run_probes", "encode_rows",
@@ -321,13 +322,9 @@ def run_probes(latents: np.ndarray, values: dict[str, np.ndarray], splits: dict[
 # latents, cached
 
 
-def _atomic_save(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def _save_npy(path: Path, array: np.ndarray) -> None:
+    with open(path, "wb") as f:  # np.save given a name would append ".npy" to the temporary's
+        np.save(f, array)
 
 
 def _weights_digest(ckpt, card: dict) -> str:
@@ -361,7 +358,7 @@ def encode_rows(model, ds, rows: np.ndarray, cache, key: dict, batch_size: int =
             raise ValueError(f"{cache} caches latents of another run (different {', '.join(diff)}); "
                              f"use another --out or delete {cache}")
     else:
-        _atomic_save(key_file, lambda f: f.write(json.dumps(key, indent=1).encode()))
+        atomic_write(key_file, lambda tmp: tmp.write_text(json.dumps(key, indent=1)))
     directions = ds.directions()
     parts = []
     bar = tqdm(total=len(rows), desc="encoding", unit="frame", disable=not progress)
@@ -379,7 +376,7 @@ def encode_rows(model, ds, rows: np.ndarray, cache, key: dict, batch_size: int =
                     z.append(model.encode(clouds.to(device)).float().cpu().numpy())
                 bar.update(len(batch))
             z = np.concatenate(z)
-            _atomic_save(path, lambda f: np.save(f, z))
+            atomic_write(path, lambda tmp: _save_npy(tmp, z))
         parts.append(z)
     bar.close()
     return np.concatenate(parts)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
 from envs import Mount
+from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.sensor import SENTINEL, RangeSensor
 
 __all__ = ["FORMAT", "VERSION", "DatasetError", "SensorConfig", "DatasetWriter", "Dataset",
@@ -119,12 +119,7 @@ class Meta:
     version: int = VERSION
 
     def write(self, folder: Path) -> None:
-        tmp = folder / (META + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(asdict(self), f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / META)
+        atomic_write(folder / META, lambda tmp: tmp.write_text(json.dumps(asdict(self))))
 
     @classmethod
     def read(cls, folder: Path) -> "Meta":

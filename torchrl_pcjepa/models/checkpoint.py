@@ -11,13 +11,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
 
@@ -32,14 +32,6 @@ ARCHITECTURE = 2
 
 class CheckpointError(ValueError):
     """A file that is not, or no longer, a loadable world-model checkpoint."""
-
-
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _paths(path) -> tuple[Path, Path]:
@@ -61,7 +53,7 @@ def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) ->
     weights, card = _paths(path)
     weights.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _atomic(weights, lambda p: save_file(state, str(p)))
+    atomic_write(weights, lambda p: save_file(state, str(p)))
     cfg = model.cfg
     body = {"format": CARD_FORMAT, "version": CARD_VERSION, "architecture": ARCHITECTURE,
             "model": cfg.model, "scene": cfg.scene, "config": cfg.to_dict(),
@@ -70,7 +62,7 @@ def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) ->
             "action_mean": list(map(float, action_mean)), "action_std": list(map(float, action_std)),
             "weights": weights.name, "weights_bytes": weights.stat().st_size,
             "weights_sha256": _sha256(weights), **info}
-    _atomic(card, lambda p: p.write_text(json.dumps(body, indent=1)))
+    atomic_write(card, lambda p: p.write_text(json.dumps(body, indent=1)))
     return card
 
 

@@ -18,7 +18,24 @@ from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_pcjepa.planning.latent_env import LatentEnv
 
-__all__ = ["CEMConfig", "LatentCEM"]
+__all__ = ["CEMConfig", "LatentCEM", "fast_bf16"]
+
+
+def fast_bf16(device) -> bool:
+    """Whether bf16 matrix products beat fp32 on ``device``: CUDA devices that support bf16, and
+    CPUs with AVX512-BF16 or AMX-BF16 units. Elsewhere PyTorch's CPU bf16 GEMM takes a slow generic
+    path (a 5-iteration CEM solve of the CPU preset: 11.1 s in bf16 against 2.4 s in fp32 on an
+    AVX2-only EPYC core)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:  # not Linux: no cheap way to tell, and fp32 is never the slow path
+        return False
+    return " avx512_bf16" in flags or " amx_bf16" in flags
 
 
 @dataclass
@@ -28,6 +45,9 @@ class CEMConfig:
     ``clip``: keep candidates inside the z-scored image of the raw action box. The paper's CEM
     (stable-worldmodel's) never clips, so the default does not; either way :class:`LatentMPC`
     clamps the raw actions it hands the env to [-1, 1], the envs' action spec.
+
+    ``precision``: the dtype of the candidate rollouts, ``"bf16"``, ``"fp32"`` or ``"auto"`` (bf16
+    where the planning device has fast bf16 units, see :func:`fast_bf16`; fp32 elsewhere).
     """
 
     samples: int = 300
@@ -35,7 +55,7 @@ class CEMConfig:
     top_k: int = 30
     horizon: int = 5
     init_std: float = 1.0
-    precision: str = "bf16"  # or "fp32": the dtype of the rollouts
+    precision: str = "auto"
     clip: bool = False
 
 
@@ -62,11 +82,14 @@ class LatentCEM(MPCPlannerBase):
         if not 2 <= self.cfg.top_k <= self.cfg.samples:
             raise ValueError(f"top_k must be in [2, samples] (the elites' spread refits the std), "
                              f"got {self.cfg.top_k}")
-        if self.cfg.precision not in ("bf16", "fp32"):
-            raise ValueError(f"precision must be 'bf16' or 'fp32', got {self.cfg.precision!r}")
+        if self.cfg.precision not in ("bf16", "fp32", "auto"):
+            raise ValueError(f"precision must be 'bf16', 'fp32' or 'auto', got {self.cfg.precision!r}")
+        self.precision = self.cfg.precision
+        if self.precision == "auto":
+            self.precision = "bf16" if fast_bf16(env.device) else "fp32"
         self.generator = torch.Generator(device=env.device).manual_seed(seed)
         self._rollout_model = (copy.deepcopy(env.jepa).to(torch.bfloat16).eval()
-                               if self.cfg.precision == "bf16" else env.jepa)
+                               if self.precision == "bf16" else env.jepa)
         self.low, self.high = env.action_spec.space.low, env.action_spec.space.high
 
     @property

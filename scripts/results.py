@@ -1,0 +1,97 @@
+"""The results table and plot of docs/results.md from ``pcjepa eval`` outputs.
+
+    python scripts/results.py --pair cube eval/cube-point-lewm-cpu eval/cube-random \
+                              --pair tworoom eval/tworoom-point-lewm-cpu eval/tworoom-random --out docs
+
+Each ``--pair SCENE MODEL RANDOM`` names a model's evaluation and Random's on the same start-goal
+lists (checked as ``pcjepa compare`` checks them). Writes ``results_table.md`` (our success beside
+the paper's Table 2, with the paired comparison against Random) and ``results.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_pcjepa.analysis.stats import check_same_lists, load_eval, paired_comparison, paired_rates
+
+# Paper Table 2 (success %, 10 seeds × 50 episodes).
+PAPER_LEWM = {"tworoom": 87.0, "reacher": 80.4, "pusht": 83.6, "cube": 66.0}
+PAPER_RANDOM = {"tworoom": 25.2, "reacher": 10.8, "pusht": 2.4, "cube": 46.0}
+TITLES = {"tworoom": "Two-Room", "reacher": "Reacher3D", "pusht": "Push-T", "cube": "Cube"}
+
+
+def rows(pairs) -> list[dict]:
+    out = []
+    for scene, model_dir, random_dir in pairs:
+        model, random = load_eval(model_dir), load_eval(random_dir)
+        check_same_lists(model, random)
+        if model["scene"] != scene:
+            raise ValueError(f"{model_dir} evaluates scene {model['scene']!r}, not {scene!r}")
+        r = paired_comparison(*paired_rates(model, random))
+        out.append({"scene": scene, "model": Path(model.get("checkpoint") or "?").name, "ours": r.mean_a,
+                    "ours_sd": model["sd"], "random": r.mean_b, "random_sd": random["sd"], "diff": r.diff,
+                    "ci95": r.ci95, "p": r.p_ttest, "seeds": r.n, "episodes": model["config"]["episodes"],
+                    "solve": model.get("solve_seconds_mean")})
+    return out
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| scene | model | ours % | Random % (ours) | Δ vs Random [95 % CI] | paired p | "
+             "paper Point-LeWM % | paper Random % | seeds × episodes | mean CEM solve (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        p = "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
+        solve = "" if r["solve"] is None else f"{r['solve']:.2f}"
+        lines.append(f"| {TITLES[r['scene']]} | `{r['model']}` | {r['ours']:.1f} ± {r['ours_sd']:.1f} | "
+                     f"{r['random']:.1f} ± {r['random_sd']:.1f} | {r['diff']:+.1f} [{r['ci95'][0]:+.1f}, "
+                     f"{r['ci95'][1]:+.1f}] | {p} | {PAPER_LEWM[r['scene']]:.1f} | {PAPER_RANDOM[r['scene']]:.1f} | "
+                     f"{r['seeds']} × {r['episodes']} | {solve} |")
+    return "\n".join(lines)
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(len(results))
+    fig, ax = plt.subplots(figsize=(1.9 * len(results) + 2.5, 3.8))
+    bars = [("Random (ours)", "random", "random_sd", "0.65"), ("CPU Point-LeWM (ours)", "ours", "ours_sd", "tab:blue")]
+    for i, (label, key, sd, colour) in enumerate(bars):
+        ax.bar(x + (i - 0.5) * 0.36, [r[key] for r in results], 0.36, yerr=[r[sd] for r in results], capsize=3,
+               color=colour, label=label)
+    for j, r in enumerate(results):
+        ax.scatter([j - 0.18], [PAPER_RANDOM[r["scene"]]], marker="_", s=500, color="k", zorder=3,
+                   label="paper" if j == 0 else None)
+        ax.scatter([j + 0.18], [PAPER_LEWM[r["scene"]]], marker="_", s=500, color="k", zorder=3)
+    ax.set_xticks(x, [TITLES[r["scene"]] for r in results])
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success % (mean ± sd over seeds)")
+    n = {(r["seeds"], r["episodes"]) for r in results}
+    ax.set_title("Planning success on the paper's protocol" +
+                 (f" ({n.pop()[0]} seeds × {results[0]['episodes']} episodes)" if len(n) == 1 else ""), fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pair", nargs=3, action="append", required=True, metavar=("SCENE", "MODEL_EVAL", "RANDOM_EVAL"))
+    ap.add_argument("--out", default="docs")
+    args = ap.parse_args()
+    results = rows(args.pair)
+    out = Path(args.out)
+    (out / "results_table.md").write_text(table(results) + "\n")
+    plot(results, out / "results.png")
+    print(table(results))
+    print(f"wrote {out / 'results_table.md'} and {out / 'results.png'}")
+
+
+if __name__ == "__main__":
+    main()
