@@ -194,3 +194,20 @@ def test_hdf5_missing_a_column_is_named(tmp_path):
         f["ep_len"], f["ep_offset"], f["action"] = [3], [0], np.zeros((3, 2))
     with pytest.raises(DatasetError, match=r"lacks the column\(s\) \['qpos', 'qvel'\]"):
         resense(tmp_path / "bad.h5", "reacher", tmp_path / "o", progress=False)
+
+
+def test_a_collection_killed_before_its_first_meta_leaves_nothing_to_refuse(tmp_path, monkeypatch):
+    from torchrl_pcjepa.data import dataset
+
+    real = dataset.Meta.write
+
+    def killed(self, folder):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dataset.Meta, "write", killed)
+    with pytest.raises(KeyboardInterrupt):
+        collect("reacher", 1, tmp_path / "r", max_steps=10, progress=False)
+    assert not (tmp_path / "r").exists()
+    monkeypatch.setattr(dataset.Meta, "write", real)
+    ds = collect("reacher", 1, tmp_path / "r", max_steps=10, progress=False)
+    assert len(ds) == 11 and [p.name for p in tmp_path.iterdir()] == ["r"]

@@ -144,3 +144,17 @@ def test_the_schedule_can_outlast_the_run(reacher_ds, tmp_path):
     cfg.train.schedule_epochs = 1
     with pytest.raises(ValueError, match="shorter than the 2 epochs"):
         train(cfg, reacher_ds.folder, tmp_path / "bad", progress=False, monitor_pairs=0)
+
+
+def test_a_run_killed_before_its_first_trainer_state_restarts(reacher_ds, tmp_path):
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "whole", **kw)
+    train(_cfg(), reacher_ds.folder, tmp_path / "cut", max_steps=3, **kw)
+    (tmp_path / "cut" / "trainer.pt").unlink()  # killed between model.json and trainer.pt
+    train(_cfg(), reacher_ds.folder, tmp_path / "cut", **kw)  # the same command starts it over
+    (tmp_path / "cut" / "trainer.pt").unlink()
+    train(_cfg(), reacher_ds.folder, tmp_path / "cut", resume=True, **kw)  # and so does --resume
+    a = torch.load(tmp_path / "whole" / "trainer.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "cut" / "log.jsonl").read_text().count("\n") == 2  # the restart's rows only

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import json
+import sys
 import math
 import os
 import pickle
@@ -149,7 +150,7 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         raise ValueError(f"dataset actions have {ds.meta.action_dim} values, the model expects blocks "
                          f"of {cfg.predictor.action_dim} (5 × {cfg.predictor.action_dim // 5})")
     t = cfg.train
-    if (out / "model.json").exists() and not resume:
+    if (out / "trainer.pt").exists() and not resume:
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose "
                               "another --out")
     torch.manual_seed(t.seed + rank)
@@ -171,8 +172,10 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(schedule, t.warmup))
     step, best = 0, None
     saved = _state(out / "trainer.pt") if resume else None
-    if resume and saved is None:
-        raise FileNotFoundError(f"--resume: {out} holds no trainer.pt to resume from")
+    if resume and saved is None and rank == 0:
+        # A kill before the first trainer.pt was complete leaves nothing to resume: start over.
+        print(f"--resume: {out} holds no trainer.pt (no checkpoint was completed); starting from step 0",
+              file=sys.stderr)
     if saved is not None:
         if saved["config"] != cfg.to_dict():
             raise ValueError(f"--resume: {out} was started with another configuration")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -184,17 +185,24 @@ class DatasetWriter:
             return cls(folder, meta, _open_frames(folder, meta))
         if folder.exists() and any(folder.iterdir()):
             raise DatasetError(f"{folder} is not empty and is not a dataset folder; choose another --out")
-        folder.mkdir(parents=True, exist_ok=True)
+        # Built beside the folder and renamed into place once meta.json is written, so a kill
+        # while the frame files are laid out leaves no half-made folder that a rerun would refuse.
+        staging = folder.with_name(f".{folder.name}.creating")
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
         scene = env.scene
         meta = Meta(scene.name, sensor_cfg, scene.state_dim, scene.action_dim, scene.target_dim,
                     env.sensor.num_rays, capacity, planned_episodes, origin, extra=extra or {})
         template = row_template(meta.state_dim, meta.action_dim, meta.target_dim, meta.num_rays,
                                 capacity, None if source is None else source[:1].expand(capacity))
-        frames = template.memmap_like(str(folder / FRAMES))
-        meta.files = {str(p.relative_to(folder)): p.stat().st_size
-                      for p in sorted((folder / FRAMES).glob("**/*.memmap"))}
-        meta.write(folder)
-        return cls(folder, meta, frames)
+        template.memmap_like(str(staging / FRAMES))
+        meta.files = {str(p.relative_to(staging)): p.stat().st_size
+                      for p in sorted((staging / FRAMES).glob("**/*.memmap"))}
+        meta.write(staging)
+        if folder.exists():
+            folder.rmdir()  # empty, checked above
+        staging.rename(folder)
+        return cls(folder, meta, _open_frames(folder, meta))
 
     def append(self, episode: TensorDict, success: bool | None) -> None:
         """Write one whole episode (a TensorDict of its frames) and record it."""
