@@ -1,24 +1,29 @@
 #!/usr/bin/env bash
 # Rebuild a shipped model from nothing: collect its dataset, train, and evaluate it beside Random
-# on the paper's protocol (10 seeds × 50 episodes). Usage: scripts/reproduce.sh SCENE [WORK_DIR]
+# on the paper's protocol. Usage: scripts/reproduce.sh SCENE [WORK_DIR]
 #
-# The commands and seeds are the ones the checkpoints in checkpoints/ were made with; the card of
-# each checkpoint records its training step and planning signals. Two cores take about 2 hours to
-# train a model (two models were trained side by side, one thread each) and 15-30 minutes to
-# evaluate it.
+# The commands and seeds are the ones the checkpoints in checkpoints/ were made with (their cards
+# record the training step and planning signals; docs/results.md the evaluation). EPISODES sets
+# the episodes per seed of the evaluation (the paper's 50 by default; docs/results.md says which
+# count each shipped number used). On two CPU cores, with two runs side by side at one thread
+# each, a training step takes about 10 s and a CEM solve about 6-12 s.
 set -euo pipefail
 scene=${1:?usage: scripts/reproduce.sh tworoom|cube [WORK_DIR]}
 work=${2:-work}
+episodes_per_seed=${EPISODES:-50}
 case "$scene" in
-  tworoom) episodes=2000 ;;
-  cube) episodes=400 ;;
+  tworoom) episodes=2000 schedule=16 ;;
+  cube) episodes=400 schedule=12 ;;
   *) echo "no shipped model for scene $scene" >&2; exit 2 ;;
 esac
 data="$work/data/$scene" run="$work/runs/$scene-point-lewm"
 pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
-# --resume continues a killed run; the first call starts it.
-resume=""; [ -f "$run/trainer.pt" ] && resume="--resume"
+# --resume continues a killed run (and starts one that has no trainer state yet).
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model point-lewm --data "$data" --out "$run" \
-    --preset cpu --epochs 10 --steps-per-epoch 200 --schedule-epochs 20 --seed 0 $resume
-pcjepa eval --ckpt "$run/best.json" --data "$data" --workers 2 --out "$work/eval/$scene-point-lewm"
-pcjepa eval --policy random --data "$data" --workers 2 --out "$work/eval/$scene-random"
+    --preset cpu --epochs 3 --steps-per-epoch 150 --schedule-epochs "$schedule" --max-steps 300 \
+    --monitor-episodes 8 --seed 0 --resume
+pcjepa eval --ckpt "$run/best.json" --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
+    --out "$work/eval/$scene-point-lewm"
+pcjepa eval --policy random --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
+    --out "$work/eval/$scene-random"
+pcjepa compare "$work/eval/$scene-point-lewm" "$work/eval/$scene-random"

@@ -196,6 +196,31 @@ def test_hdf5_missing_a_column_is_named(tmp_path):
         resense(tmp_path / "bad.h5", "reacher", tmp_path / "o", progress=False)
 
 
+def _reacher_h5(path, lengths, offsets, rows=12, action_width=2, qvel_rows=None):
+    with h5py.File(path, "w") as f:
+        f["ep_len"], f["ep_offset"] = np.asarray(lengths, np.int64), np.asarray(offsets, np.int64)
+        f["action"] = np.zeros((rows, action_width), np.float32)
+        f["qpos"] = np.zeros((rows, 2))
+        f["qvel"] = np.zeros((rows if qvel_rows is None else qvel_rows, 2))
+    return path
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(lengths=[6, 6], offsets=[0, 3]), "episode 1 starts at row 3, inside episode 0"),
+    (dict(lengths=[6, 0], offsets=[0, 6]), "episode 1 has ep_len 0"),
+    (dict(lengths=[6, -2], offsets=[0, 6]), "episode 1 has ep_len -2"),
+    (dict(lengths=[6, 7], offsets=[0, 6]), "episode 1 spans rows 6..12, outside the file's 12 rows"),
+    (dict(lengths=[6, 6], offsets=[0, 6], action_width=3), "actions have 3 values, scene 'reacher' takes 2"),
+    (dict(lengths=[6, 6], offsets=[0, 6], qvel_rows=10), "column\\(s\\) {'qvel': 10} do not have the 12 rows"),
+    (dict(lengths=[], offsets=[], rows=0), "holds no episodes"),
+])
+def test_bad_hdf5_episode_indexes_are_refused_before_anything_is_written(tmp_path, kwargs, message):
+    src = _reacher_h5(tmp_path / "bad.h5", **kwargs)
+    with pytest.raises(DatasetError, match=message):
+        resense(src, "reacher", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_collection_killed_before_its_first_meta_leaves_nothing_to_refuse(tmp_path, monkeypatch):
     from torchrl_pcjepa.data import dataset
 

@@ -84,6 +84,10 @@ def read_hdf5(path, name: str) -> tuple[dict, np.ndarray, np.ndarray]:
                                f"scene {name!r}; it has {sorted(f.keys())}")
         lengths, offsets = np.asarray(f["ep_len"], np.int64), np.asarray(f["ep_offset"], np.int64)
         rows = len(f["action"])
+        keys = next(k for (k, _), m in zip(HDF5_LAYOUTS[name], missing) if not m)
+        short = {c: len(f[c]) for c in keys if len(f[c]) != rows}
+        if short:
+            raise DatasetError(f"{path}: column(s) {short} do not have the {rows} rows of 'action'")
         cols = {}
 
         def grab(key, obj):
@@ -91,9 +95,31 @@ def read_hdf5(path, name: str) -> tuple[dict, np.ndarray, np.ndarray]:
                 cols[key] = np.asarray(obj)
 
         f.visititems(grab)
-    if (offsets + lengths).max() > rows or (np.diff(offsets) < 0).any():
-        raise DatasetError(f"{path}: ep_offset/ep_len do not index the {rows} rows in order")
+    _check_episode_index(path, offsets, lengths, rows)
     return cols, offsets, lengths
+
+
+def _check_episode_index(path, offsets: np.ndarray, lengths: np.ndarray, rows: int) -> None:
+    """Refuse an episode index that would drop, duplicate or invent rows, naming the first fault."""
+    if rows == 0 or len(lengths) == 0:
+        raise DatasetError(f"{path} holds no episodes ({rows} rows, {len(lengths)} ep_len entries)")
+    if offsets.ndim != 1 or offsets.shape != lengths.shape:
+        raise DatasetError(f"{path}: ep_offset has shape {offsets.shape} and ep_len {lengths.shape}; "
+                           "they need one entry per episode each")
+    bad = np.flatnonzero(lengths < 1)
+    if bad.size:
+        raise DatasetError(f"{path}: episode {bad[0]} has ep_len {lengths[bad[0]]}; every episode needs "
+                           "at least one row")
+    if offsets.min() < 0 or (offsets + lengths).max() > rows:
+        e = int(np.flatnonzero((offsets < 0) | (offsets + lengths > rows))[0])
+        raise DatasetError(f"{path}: episode {e} spans rows {offsets[e]}..{offsets[e] + lengths[e] - 1}, "
+                           f"outside the file's {rows} rows")
+    overlap = np.flatnonzero(offsets[1:] < offsets[:-1] + lengths[:-1])
+    if overlap.size:
+        e = int(overlap[0])
+        raise DatasetError(f"{path}: episode {e + 1} starts at row {offsets[e + 1]}, inside episode {e} "
+                           f"(rows {offsets[e]}..{offsets[e] + lengths[e] - 1}); episodes must be in "
+                           "order and must not overlap")
 
 
 def _worker(name: str, sensor_cfg: dict):
@@ -169,6 +195,9 @@ def resense(src, name: str, out, workers: int = 2, progress: bool = True, **sens
     dim = episodes[0][0]["state"].shape[-1]
     if dim != env.scene.state_dim:
         raise DatasetError(f"{src}: states have {dim} values, scene {name!r} needs {env.scene.state_dim}")
+    width = episodes[0][0]["action"].shape[-1]
+    if width != env.scene.action_dim:
+        raise DatasetError(f"{src}: actions have {width} values, scene {name!r} takes {env.scene.action_dim}")
     rows = sum(td.shape[0] for td, _ in episodes)
     writer = DatasetWriter.create(Path(out), env, len(episodes), rows, origin, source=source)
     dims = (env.scene.state_dim, env.scene.action_dim, env.scene.target_dim, env.sensor.num_rays)
