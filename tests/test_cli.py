@@ -123,3 +123,25 @@ def test_eval_output_folders_do_not_collide(tmp_path, capsys, monkeypatch):
     args = build_parser().parse_args(["eval", "--data", "d", "--ckpt", "checkpoints/cube-point-lewm-cpu.json",
                                       "--planner", "mppi"])
     assert _eval_out(args) == str(Path("eval") / "cube-point-lewm-cpu-mppi")
+
+
+def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
+    from torchrl_pcjepa.data.collect import collect
+
+    data = collect("reacher", 1, tmp_path / "d", max_steps=30, progress=False)
+    meta = data.folder / "meta.json"
+    good = meta.read_bytes()
+    for content, named in ((b"\x89\xff\x00binary", "meta.json is truncated or corrupt"),
+                           (b"[1, 2]", "meta.json is not a dataset description"),
+                           (good.replace(b'"rows"', b'"rowz"'), "meta.json is malformed")):
+        meta.write_bytes(content)
+        assert main(["eval", "--data", str(data.folder), "--policy", "random", "--seeds", "1"]) == 2
+        err = capsys.readouterr().err
+        assert named in err and "Traceback" not in err and err.count("\n") == 1, err
+    meta.write_bytes(good)
+    blocked = tmp_path / "a-file"  # an output folder that cannot be made, whoever runs the tests
+    blocked.write_text("")
+    assert main(["eval", "--data", str(data.folder), "--policy", "random", "--seeds", "1", "--episodes", "1",
+                 "--out", str(blocked / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "a-file" in err and "Traceback" not in err

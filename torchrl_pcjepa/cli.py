@@ -329,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
+    except (ValueError, KeyError, OSError) as err:  # OSError: missing, existing or unwritable paths
         print(f"pcjepa {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -131,14 +131,19 @@ class Meta:
             raise DatasetError(f"{folder} is not a dataset folder: it has no {META}")
         try:
             raw = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise DatasetError(f"{path} is truncated or corrupt: {err}") from None
+        if not isinstance(raw, dict):
+            raise DatasetError(f"{path} is not a dataset description: it holds a JSON {type(raw).__name__}")
         if raw.get("format") != FORMAT:
             raise DatasetError(f"{folder} holds a foreign format {raw.get('format')!r}, not {FORMAT!r}")
         if raw.get("version") != VERSION:
             raise DatasetError(f"{folder} has format version {raw.get('version')}, this library "
                                f"reads version {VERSION}")
-        return cls(**raw)
+        try:
+            return cls(**raw)
+        except TypeError as err:  # fields missing or unknown
+            raise DatasetError(f"{path} is malformed: {err}") from None
 
 
 class DatasetWriter:
