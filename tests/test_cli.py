@@ -145,3 +145,10 @@ def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
                  "--out", str(blocked / "e")]) == 2
     err = capsys.readouterr().err
     assert "a-file" in err and "Traceback" not in err
+
+
+def test_progress_into_a_log_is_not_a_flood_of_updates():
+    r = subprocess.run([sys.executable, "-m", "torchrl_pcjepa.cli", "stats", "tworoom", "--frames", "60"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "scanning tworoom" in r.stderr
+    assert r.stderr.count("\r") <= 3, r.stderr  # the opening line, perhaps one update, the last one
