@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -82,6 +83,13 @@ def _run_collect(out, episodes):
                              "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+def _children(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (Linux /proc), zombies excepted."""
+    kids = [int(c) for t in Path(f"/proc/{pid}/task").iterdir()
+            for c in (t / "children").read_text().split()]
+    return [k for k in kids if Path(f"/proc/{k}/stat").read_text().split()[2] != "Z"]
+
+
 def test_a_killed_collection_resumes_with_no_episode_lost_or_duplicated(tmp_path):
     out = tmp_path / "killed"
     proc = _run_collect(out, 12)
@@ -91,8 +99,14 @@ def test_a_killed_collection_resumes_with_no_episode_lost_or_duplicated(tmp_path
         if meta.exists() and len(json.loads(meta.read_text())["episodes"]) >= 3:
             break
         time.sleep(0.05)
+    workers = _children(proc.pid)
+    assert workers
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    deadline = time.time() + 10
+    while any(Path(f"/proc/{w}").exists() for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()], "workers outlived the killed collect"
     done = len(json.loads((out / "meta.json").read_text())["episodes"])
     assert 3 <= done < 12
     with pytest.raises(DatasetError, match="unfinished"):

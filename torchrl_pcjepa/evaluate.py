@@ -18,11 +18,9 @@ goal clouds (``scope="both"``), reseeded by each episode's number so a degraded 
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import csv
 import hashlib
 import json
-import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,6 +31,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import open_dataset
+from torchrl_pcjepa.workers import process_pool
 
 __all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
            "mpc_policy", "play_episode", "perturbed", "run_identity"]
@@ -240,7 +239,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     args = [[ckpt] * len(todo), [ds.scene] * len(todo), [cfg] * len(todo), [t[1] for t in todo],
             [t[2] for t in todo], [t[3] for t in todo]]
     if workers > 1 and todo:
-        pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        pool = process_pool(workers)
         outcomes = pool.map(run_episode, *args)
     else:
         pool, outcomes = None, map(run_episode, *args)

@@ -10,8 +10,6 @@ uninterrupted one would have; episodes are written whole and in order.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +19,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import DatasetWriter, row_template
+from torchrl_pcjepa.workers import process_pool
 
 __all__ = ["EpisodeProtocol", "PROTOCOLS", "collect", "run_episode"]
 
@@ -115,8 +114,7 @@ def collect(name: str, episodes: int, out, seed: int = 0, workers: int = 2,
     bar = tqdm(total=episodes, initial=writer.episodes_done, desc=f"collecting {name}",
                disable=not progress, unit="ep")
     if todo:
-        ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with process_pool(workers) as pool:
             # map keeps submission order, so episodes land in the file in id order
             results = pool.map(run_episode, [name] * len(todo), [seed] * len(todo), todo,
                                [steps] * len(todo))

@@ -10,8 +10,6 @@ keeps every source column (HDF5 columns under ``source``) beside the new ranges 
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import DatasetError, DatasetWriter, open_dataset, row_template
+from torchrl_pcjepa.workers import process_pool
 
 __all__ = ["HDF5_LAYOUTS", "read_hdf5", "resense", "replay_mismatch"]
 
@@ -204,7 +203,7 @@ def resense(src, name: str, out, workers: int = 2, progress: bool = True, **sens
     todo = list(range(writer.episodes_done, len(episodes)))
     bar = tqdm(total=rows, initial=writer.rows, desc=f"re-sensing {name}", unit="frame",
                disable=not progress)
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    with process_pool(workers) as pool:
         results = pool.map(_sense, [name] * len(todo), [writer.meta.sensor] * len(todo),
                            [episodes[i][0]["state"].numpy() for i in todo])
         for i, (ranges, targets) in zip(todo, results):
