@@ -22,7 +22,11 @@ pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model point-lewm --data "$data" --out "$run" \
     --preset cpu --epochs 3 --steps-per-epoch 150 --schedule-epochs "$schedule" --max-steps 300 \
     --monitor-episodes 8 --seed 0 --resume
-pcjepa eval --ckpt "$run/best.json" --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
+# The checkpoint that planned best in training, under the name the project ships it as.
+ckpt="$work/checkpoints/$scene-point-lewm-cpu"
+python -c "import sys; from torchrl_pcjepa.models import copy_world_model; copy_world_model(*sys.argv[1:])" \
+    "$run/best.json" "$ckpt"
+OMP_NUM_THREADS=1 pcjepa eval --ckpt "$ckpt.json" --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
     --out "$work/eval/$scene-point-lewm"
 pcjepa eval --policy random --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
     --out "$work/eval/$scene-random"

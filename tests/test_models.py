@@ -265,3 +265,17 @@ def test_weights_and_card_are_written_with_the_same_permissions(tmp_path):
     os.umask(umask)
     assert mode(card) == mode(card.with_suffix(".safetensors")) == 0o666 & ~umask
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.safetensors"]  # no temporaries left
+
+
+def test_a_copied_checkpoint_keeps_its_weights_and_training_record(tmp_path):
+    from torchrl_pcjepa.models import copy_world_model
+
+    torch.manual_seed(0)
+    src = save_world_model(tmp_path / "run" / "best", PointJEPA(tiny("tworoom")), [0.1, 0.0], [1.0, 2.0],
+                           step=300, planning={"success": 0.75})
+    dst = copy_world_model(src, tmp_path / "shipped" / "tworoom-point-lewm-cpu")
+    card = json.loads(dst.read_text())
+    assert card["weights"] == "tworoom-point-lewm-cpu.safetensors" and card["step"] == 300
+    assert card["planning"] == {"success": 0.75} and card["action_std"] == [1.0, 2.0]
+    a, b = load_world_model(src).model.state_dict(), load_world_model(dst).model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)

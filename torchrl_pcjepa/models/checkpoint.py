@@ -21,7 +21,8 @@ from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
 
-__all__ = ["CheckpointError", "CARD_FORMAT", "save_world_model", "load_world_model", "WorldModel"]
+__all__ = ["CheckpointError", "CARD_FORMAT", "save_world_model", "load_world_model", "copy_world_model",
+           "WorldModel"]
 
 CARD_FORMAT = "torchrl-pcjepa-world-model"
 CARD_VERSION = 1
@@ -155,3 +156,23 @@ def _check_statistics(card_path: Path, card: dict) -> None:
     if not all(math.isfinite(x) for x in mean + std) or min(std) <= 0:
         raise CheckpointError(f"{card_path}: action statistics must be finite with positive std, got "
                               f"mean {mean}, std {std}")
+
+
+# What save_world_model writes itself; the rest of a card (step, dataset, planning signals) is the
+# caller's and travels with a copy.
+_CARD_OWN = ("format", "version", "architecture", "model", "scene", "config", "frameskip", "context",
+             "workspace", "action_mean", "action_std", "weights", "weights_bytes", "weights_sha256")
+
+
+def copy_world_model(src, dst) -> Path:
+    """Write the checkpoint ``src`` (checked as :func:`load_world_model` checks it) under the name
+    ``dst``, weights and card together, keeping the card's training record.
+
+    Examples:
+        >>> copy_world_model("runs/cube/best.json", "checkpoints/cube-point-lewm-cpu")  # doctest: +SKIP
+        PosixPath('checkpoints/cube-point-lewm-cpu.json')
+    """
+    wm = load_world_model(src)
+    info = {k: v for k, v in wm.card.items() if k not in _CARD_OWN}
+    return save_world_model(dst, wm.model, wm.card["action_mean"], wm.card["action_std"], **info)
+
