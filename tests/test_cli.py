@@ -51,8 +51,9 @@ def test_compare_reports_the_paired_tests(tmp_path, capsys):
     assert "| -17.3 |" in out and f"| {p:.3f} |" in out and "TOST p (±10)" in out
     assert "A and B differ" in out and "A is 17.3 points worse" in out
     assert "Equivalence within ±10 points is not established" in out
-    assert main(["compare", str(a), str(b), "--margin", "30"]) == 0
+    assert main(["compare", str(a), str(b), "--margin", "30", "--plot", str(tmp_path / "ab.png")]) == 0
     assert "Equivalent within ±30 points" in capsys.readouterr().out
+    assert (tmp_path / "ab.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_compare_pairs_by_seed_and_refuses_other_lists(tmp_path, capsys):

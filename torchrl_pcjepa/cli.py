@@ -138,7 +138,7 @@ def _cmd_attention(args) -> None:
 
 def _cmd_compare(args) -> None:
     from torchrl_pcjepa.analysis.stats import (check_same_lists, format_comparison, load_eval,
-                                               paired_comparison, paired_rates)
+                                               paired_comparison, paired_rates, save_comparison_png)
 
     a, b = load_eval(args.a), load_eval(args.b)
     check_same_lists(a, b)
@@ -148,7 +148,11 @@ def _cmd_compare(args) -> None:
     if a["config"].get("budget") != b["config"].get("budget"):
         print(f"pcjepa compare: note: the budgets differ ({a['config'].get('budget')} vs "
               f"{b['config'].get('budget')} env steps)", file=sys.stderr)
-    print(format_comparison(a, b, paired_comparison(*paired_rates(a, b), margin=args.margin)))
+    r = paired_comparison(*paired_rates(a, b), margin=args.margin)
+    print(format_comparison(a, b, r))
+    if args.plot:
+        save_comparison_png(a, b, r, args.plot)
+        print(f"wrote {args.plot}")
 
 
 def _bytes_per_frame(ds) -> float:
@@ -322,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("a", help="an eval output folder (or its results.json)")
     cp.add_argument("b", help="another one, evaluated on the same start-goal lists")
     cp.add_argument("--margin", type=float, default=10.0, help="TOST equivalence margin in points (positive)")
+    cp.add_argument("--plot", default=None, help="PNG of both evaluations' success per seed")
     cp.set_defaults(func=_cmd_compare)
     return p
 

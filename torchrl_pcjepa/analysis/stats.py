@@ -22,7 +22,7 @@ import numpy as np
 from scipy import stats
 
 __all__ = ["PairedComparison", "paired_comparison", "load_eval", "check_same_lists", "paired_rates",
-           "format_comparison"]
+           "format_comparison", "save_comparison_png"]
 
 
 @dataclass(frozen=True)
@@ -192,3 +192,31 @@ def format_comparison(a: dict, b: dict, r: PairedComparison) -> str:
     lines.append("per-seed success % (A / B): " + ", ".join(
         f"{s}: {per_a[s]:.0f}/{per_b[s]:.0f}" for s in sorted(per_a)))
     return "\n".join(lines)
+
+
+def save_comparison_png(a: dict, b: dict, r: PairedComparison, path) -> None:
+    """Both evaluations' success per seed side by side, their means, and the paired result."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seeds = list(a["seeds"])
+    per_b = dict(zip(b["seeds"], b["per_seed"]))
+    x = np.arange(len(seeds))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(seeds) + 2.5), 3.6))
+    for i, (label, rates, mean, colour) in enumerate((
+            (f"A: {_label(a)}", a["per_seed"], r.mean_a, "tab:blue"),
+            (f"B: {_label(b)}", [per_b[s] for s in seeds], r.mean_b, "0.6"))):
+        ax.bar(x + (i - 0.5) * 0.4, rates, 0.4, color=colour, label=f"{label}: mean {mean:.1f} %")
+        ax.axhline(mean, color=colour, ls="--", lw=1)
+    ax.set_xticks(x, [str(s) for s in seeds])
+    ax.set_xlabel("evaluation seed (the same start-goal pairs for A and B)")
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 110)
+    ax.set_title(f"{a['scene']}: A − B = {r.diff:+.1f} points [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}], paired t "
+                 f"{_p_is(r.p_ttest)}, {r.n} seeds × {a['config'].get('episodes')} episodes", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
