@@ -65,9 +65,8 @@ def plot(results: list[dict], path: Path) -> None:
         ax.bar(x + (i - 0.5) * 0.36, [r[key] for r in results], 0.36, yerr=[r[sd] for r in results], capsize=3,
                color=colour, label=label)
     for j, r in enumerate(results):
-        ax.scatter([j - 0.18], [PAPER_RANDOM[r["scene"]]], marker="_", s=500, color="k", zorder=3,
-                   label="paper" if j == 0 else None)
-        ax.scatter([j + 0.18], [PAPER_LEWM[r["scene"]]], marker="_", s=500, color="k", zorder=3)
+        ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER_LEWM[r["scene"]]], marker="D", s=45,
+                   color="tab:red", edgecolors="k", zorder=3, label="paper, Table 2 (same bar)" if j == 0 else None)
     ax.set_xticks(x, [TITLES[r["scene"]] for r in results])
     ax.set_ylim(0, 100)
     ax.set_ylabel("success % (mean ± sd over seeds)")
