@@ -149,7 +149,18 @@ def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
 
 
 def test_progress_into_a_log_is_not_a_flood_of_updates():
-    r = subprocess.run([sys.executable, "-m", "torchrl_pcjepa.cli", "stats", "tworoom", "--frames", "60"],
-                       capture_output=True, text=True)
-    assert r.returncode == 0 and "scanning tworoom" in r.stderr
-    assert r.stderr.count("\r") <= 3, r.stderr  # the opening line, perhaps one update, the last one
+    import io
+    import time
+
+    from torchrl_pcjepa.progress import progress_bar
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    redraws = {}
+    for name, stream in (("log", io.StringIO()), ("terminal", Terminal())):
+        for _ in progress_bar(range(30), file=stream):
+            time.sleep(0.02)
+        redraws[name] = stream.getvalue().count("\r")
+    assert redraws["log"] <= 2 < 4 <= redraws["terminal"], redraws  # the opening and final lines only

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -333,10 +332,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not sys.stderr.isatty():
-        # Progress bars into a log file: a line every 30 s instead of a carriage return every 0.1 s
-        # (tqdm reads this when it is first imported, which the commands do lazily).
-        os.environ.setdefault("TQDM_MININTERVAL", "30")
     try:
         args.func(args)
     except (ValueError, KeyError, OSError) as err:  # OSError: missing, existing or unwritable paths

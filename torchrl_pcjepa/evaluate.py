@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.workers import process_pool
+from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
            "mpc_policy", "play_episode", "perturbed", "run_identity"]
@@ -232,7 +232,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
         "identity": identity})))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
-    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo),
+    bar = progress_bar(total=len(tasks), initial=len(tasks) - len(todo),
                desc=f"evaluating {cfg.policy if cfg.policy == 'random' else cfg.planner}",
                disable=not progress)
     ckpt = None if ckpt is None else str(ckpt)

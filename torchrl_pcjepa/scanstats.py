@@ -5,10 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from envs import Scene
 from torchrl_pcjepa.sensor import RangeSensor
+from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["ScanStats", "PAPER_TABLE1", "frame_shares", "scene_scan_stats", "dataset_scan_stats",
            "format_table", "format_dataset_table"]
@@ -53,7 +53,7 @@ def scene_scan_stats(scene: Scene, sensor: RangeSensor, frames: int = 300, seed:
     rng = np.random.default_rng(seed)
     ground = np.asarray(scene.ground_geoms)
     rows = []
-    for _ in tqdm(range(frames), desc=f"scanning {scene.name}", disable=not progress):
+    for _ in progress_bar(range(frames), desc=f"scanning {scene.name}", disable=not progress):
         start, goal = scene.sample_task(rng)
         scene.reset_to(start, goal)
         for _ in range(int(rng.integers(0, 40))):

@@ -17,17 +17,16 @@ from __future__ import annotations
 
 import copy
 import json
-import sys
 import math
 import os
 import pickle
+import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from tqdm.auto import tqdm
 
 from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.data.dataset import open_dataset
@@ -38,6 +37,7 @@ from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
 from torchrl_pcjepa.models.objectives import sigreg
 from torchrl_pcjepa.monitor import PlanningMonitor
+from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["train", "calibrated", "collapse_monitor", "warmup_cosine", "precision_context"]
 
@@ -205,7 +205,7 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         if log_path.exists():
             _drop_rows_after(log_path, step)
     stop = min(total, max_steps) if max_steps else total
-    bar = tqdm(total=stop, initial=step, desc=f"training {cfg.model} on {cfg.scene}",
+    bar = progress_bar(total=stop, initial=step, desc=f"training {cfg.model} on {cfg.scene}",
                disable=not progress or rank != 0)
     row: dict = {}
     t0 = time.time()

@@ -29,9 +29,9 @@ from typing import Callable
 import numpy as np
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from torchrl_pcjepa.atomic import atomic_write
+from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["Property", "PROPERTIES", "property_values", "probe_rows", "episode_splits", "RidgeProbe",
            "fit_ridge", "MLPProbe", "fit_mlp", "r2_score", "ProbeResult", "run_probes", "encode_rows",
@@ -307,7 +307,7 @@ def run_probes(latents: np.ndarray, values: dict[str, np.ndarray], splits: dict[
     x = np.asarray(latents, np.float64)
     tr, va, te = splits["train"], splits["val"], splits["test"]
     out = []
-    for name, y in tqdm(values.items(), desc="probing", disable=not progress, unit="property"):
+    for name, y in progress_bar(values.items(), desc="probing", disable=not progress, unit="property"):
         y = np.asarray(y, np.float64)
         ridge = fit_ridge(x[tr], y[tr], x[va], y[va])
         mlp = fit_mlp(x[tr], y[tr], x[va], y[va], seed=seed, **mlp_kwargs)
@@ -361,7 +361,7 @@ def encode_rows(model, ds, rows: np.ndarray, cache, key: dict, batch_size: int =
         atomic_write(key_file, lambda tmp: tmp.write_text(json.dumps(key, indent=1)))
     directions = ds.directions()
     parts = []
-    bar = tqdm(total=len(rows), desc="encoding", unit="frame", disable=not progress)
+    bar = progress_bar(total=len(rows), desc="encoding", unit="frame", disable=not progress)
     for start in range(0, len(rows), chunk):
         path = cache / f"{start:08d}.npy"
         if path.exists():

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import DatasetWriter, row_template
 from torchrl_pcjepa.workers import process_pool
+from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["EpisodeProtocol", "PROTOCOLS", "collect", "run_episode"]
 
@@ -111,7 +111,7 @@ def collect(name: str, episodes: int, out, seed: int = 0, workers: int = 2,
                                   extra={"seed": seed, "max_steps": steps})
     dims = (env.scene.state_dim, env.scene.action_dim, env.scene.target_dim, env.sensor.num_rays)
     todo = list(range(writer.episodes_done, episodes))
-    bar = tqdm(total=episodes, initial=writer.episodes_done, desc=f"collecting {name}",
+    bar = progress_bar(total=episodes, initial=writer.episodes_done, desc=f"collecting {name}",
                disable=not progress, unit="ep")
     if todo:
         with process_pool(workers) as pool:

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from torchrl_pcjepa.data.dataset import DatasetError, DatasetWriter, open_dataset, row_template
 from torchrl_pcjepa.workers import process_pool
+from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["HDF5_LAYOUTS", "read_hdf5", "resense", "replay_mismatch"]
 
@@ -201,7 +201,7 @@ def resense(src, name: str, out, workers: int = 2, progress: bool = True, **sens
     writer = DatasetWriter.create(Path(out), env, len(episodes), rows, origin, source=source)
     dims = (env.scene.state_dim, env.scene.action_dim, env.scene.target_dim, env.sensor.num_rays)
     todo = list(range(writer.episodes_done, len(episodes)))
-    bar = tqdm(total=rows, initial=writer.rows, desc=f"re-sensing {name}", unit="frame",
+    bar = progress_bar(total=rows, initial=writer.rows, desc=f"re-sensing {name}", unit="frame",
                disable=not progress)
     with process_pool(workers) as pool:
         results = pool.map(_sense, [name] * len(todo), [writer.meta.sensor] * len(todo),
