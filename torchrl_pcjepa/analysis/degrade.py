@@ -93,7 +93,12 @@ def format_degrade_table(summary: dict) -> str:
              f"{summary['episodes']} episodes on the same start-goal lists", "",
              "| condition | success % | share of clean | Δ vs clean (paired p) |", "|---|---|---|---|"]
     for r in summary["rows"]:
-        vs = "" if r["diff"] is None else f"{r['diff']:+.1f} (p = {r['p_ttest']:.3f})"
+        if r["diff"] is None:
+            vs = ""
+        elif np.isnan(r["p_ttest"]):
+            vs = f"{r['diff']:+.1f} (the same on every seed)"
+        else:
+            vs = f"{r['diff']:+.1f} (p = {r['p_ttest']:.3f})"
         lines.append(f"| {r['condition']} | {r['mean']:.1f} ± {r['sd']:.1f} | {r['relative_percent']:.0f} % | {vs} |")
     return "\n".join(lines)
 
