@@ -1,7 +1,7 @@
 """The results table and plot of docs/results.md from ``pcjepa eval`` outputs.
 
-    python scripts/results.py --pair cube eval/cube-point-lewm-cpu eval/cube-random \
-                              --pair tworoom eval/tworoom-point-lewm-cpu eval/tworoom-random --out docs
+    python scripts/results.py --pair cube work/eval/cube-point-lewm work/eval/cube-random \
+                              --pair tworoom work/eval/tworoom-point-lewm work/eval/tworoom-random --out docs
 
 Each ``--pair SCENE MODEL RANDOM`` names a model's evaluation and Random's on the same start-goal
 lists (checked as ``pcjepa compare`` checks them). Writes ``results_table.md`` (our success beside
