@@ -91,12 +91,29 @@ def _cmd_train(args) -> None:
           f"; per-epoch log {out / 'log.jsonl'}")
 
 
+def _cmd_train_goal(args) -> None:
+    from torchrl_pcjepa.models.target import target_preset
+    from torchrl_pcjepa.train_goal import train_goal
+
+    cfg = target_preset(args.preset, args.head, args.use_z)
+    for name in ("epochs", "batch_size", "seed"):
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name))
+    best = train_goal(args.ckpt, args.data, args.out, cfg, episodes=args.episodes, resume=args.resume,
+                      cache=args.cache)
+    out = Path(args.out)
+    print(f"{args.head} head{' with z_t' if args.use_z else ''}: best epoch {best['epoch']} (validation "
+          f"mse {best['val_mse']:.3f}, goal closer than the current latent on {100 * best['val_closer']:.0f} % "
+          f"of pairs); head {out / 'head.json'}; per-epoch log {out / 'log.jsonl'}")
+
+
 def _cmd_eval(args) -> None:
     from torchrl_pcjepa.evaluate import EvalConfig, evaluate, parse_seeds
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner,
                      policy=args.policy, budget=args.budget, noise=args.noise, dropout=args.dropout,
-                     scope=args.scope)
+                     scope=args.scope, goal=args.goal,
+                     goal_ckpt=None if args.goal_ckpt is None else str(Path(args.goal_ckpt).resolve()))
     if cfg.policy == "mpc" and args.ckpt is None:
         raise ValueError("--policy mpc needs --ckpt (a model.json); --policy random needs none")
     args.out = args.out or _eval_out(args)
@@ -108,7 +125,7 @@ def _cmd_eval(args) -> None:
 
 
 def _cmd_degrade(args) -> None:
-    from torchrl_pcjepa.analysis.degrade import degrade, format_degrade_table
+    from torchrl_pcjepa.analysis.degrade import degrade
     from torchrl_pcjepa.evaluate import EvalConfig, parse_seeds
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner)
@@ -187,6 +204,8 @@ def _eval_out(args) -> str:
         ckpt = Path(args.ckpt)
         name = f"{ckpt.parent.name}-{ckpt.stem}" if ckpt.stem in ("model", "best") else ckpt.stem
         name += "" if args.planner == "ours" else f"-{args.planner}"
+        if args.goal == "target":
+            name += f"-target-{Path(args.goal_ckpt).parent.name}"
     degraded = [f"noise{args.noise:g}"] * bool(args.noise) + [f"dropout{args.dropout:g}"] * bool(args.dropout)
     if degraded:
         name += "-" + "-".join(degraded) + ("-both" if args.scope == "both" else "")
@@ -290,7 +309,30 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--dropout", type=float, default=0.0, help="share of returns turned into misses (paper: 0.25, 0.5)")
     e.add_argument("--scope", choices=("obs", "both"), default="obs",
                    help="degrade the observed scans only, or the goal scan too")
+    e.add_argument("--goal", choices=("cloud", "target"), default="cloud",
+                   help="goal latent from the goal scan, or from the 3-D goal target through --goal-ckpt")
+    e.add_argument("--goal-ckpt", dest="goal_ckpt", default=None,
+                   help="head.json of a target head trained for --ckpt (pcjepa train-goal)")
     e.set_defaults(func=_cmd_eval)
+
+    tg = command("train-goal", help="train a target-to-latent head on a world model's frozen latents")
+    tg.add_argument("--ckpt", required=True, help="model.json of the world model the head serves")
+    tg.add_argument("--data", required=True, help="dataset folder of the model's scene")
+    tg.add_argument("--out", required=True, help="run folder: head.json/.safetensors, latents/, trainer.pt, log")
+    tg.add_argument("--head", choices=("mlp", "shortcut"), default="mlp",
+                    help="residual MLP (conditional mean) or one-step shortcut flow model (a sample)")
+    tg.add_argument("--use-z", dest="use_z", action="store_true", help="condition on the current latent z_t")
+    tg.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
+                    help="head and training sizes: the paper's, or a small one that trains on CPUs")
+    tg.add_argument("--episodes", type=COUNT, default=None,
+                    help="encode this many episodes, drawn by --seed (None: all)")
+    tg.add_argument("--epochs", type=COUNT, help="epochs (None: the preset's)")
+    tg.add_argument("--batch-size", dest="batch_size", type=COUNT, help="pairs per step (None: the preset's)")
+    tg.add_argument("--seed", type=NATURAL, help="seed of the episode draw, pairs and initialisation (None: 0)")
+    tg.add_argument("--cache", default=None,
+                    help="latent cache folder (None: OUT/latents); heads of one model and dataset can share one")
+    tg.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tg.set_defaults(func=_cmd_train_goal)
 
     dg = command("degrade", help="the sensor-degradation sweep (paper Table 3) on the same lists")
     dg.add_argument("--ckpt", required=True, help="model.json of a trained world model")

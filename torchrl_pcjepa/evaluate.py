@@ -54,6 +54,7 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 
 SCOPES = ("obs", "both")
+GOALS = ("cloud", "target")
 
 
 @dataclass
@@ -75,8 +76,16 @@ class EvalConfig:
     noise: float = 0.0
     dropout: float = 0.0
     scope: str = "obs"
+    goal: str = "cloud"  # or "target": the goal latent from goal_target through goal_ckpt's head
+    goal_ckpt: str | None = None
 
     def __post_init__(self) -> None:
+        if self.goal not in GOALS:
+            raise ValueError(f"goal must be one of {GOALS}, got {self.goal!r}")
+        if (self.goal == "target") != (self.goal_ckpt is not None):
+            raise ValueError("--goal target plans through a target head: give --goal-ckpt (and only then)")
+        if self.goal == "target" and self.policy == "random":
+            raise ValueError("the random policy has no goal latent: --goal target needs --policy mpc")
         if self.scope not in SCOPES:
             raise ValueError(f"scope must be one of {SCOPES}, got {self.scope!r}")
         if not 0 <= self.noise < 1:
@@ -115,9 +124,10 @@ def _sha256_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def run_identity(ds, tasks, ckpt=None) -> dict:
+def run_identity(ds, tasks, ckpt=None, goal_ckpt=None) -> dict:
     """What a run is, by content: SHA-256 of the dataset's ``meta.json``, of the task list
-    (seed, episode number, start and goal states) and, for a model, of its card and weights."""
+    (seed, episode number, start and goal states) and, for a model (and a target head), of its
+    card and weights."""
     h = hashlib.sha256()
     for seed, start, goal, number in tasks:
         h.update(np.asarray([seed, number], np.int64).tobytes())
@@ -128,6 +138,10 @@ def run_identity(ds, tasks, ckpt=None) -> dict:
         card = Path(ckpt).with_suffix(".json")
         ident["card_sha256"] = _sha256_file(card)
         ident["weights_sha256"] = _sha256_file(card.with_name(json.loads(card.read_text())["weights"]))
+    if goal_ckpt is not None:
+        card = Path(goal_ckpt).with_suffix(".json")
+        ident["goal_card_sha256"] = _sha256_file(card)
+        ident["goal_weights_sha256"] = _sha256_file(card.with_name(json.loads(card.read_text())["weights"]))
     return ident
 
 
@@ -144,16 +158,17 @@ def start_goal_pairs(ds, seed: int, episodes: int, offset: int = 25) -> np.ndarr
 _WORKER: dict = {}
 
 
-def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig):
-    """The real env wrapped for latent MPC and the policy that plans on it, for an in-memory model."""
-    from torchrl_pcjepa.planning import LatentEnv, LatentMPC, make_planner, mpc_env
+def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig, goal_head=None):
+    """The real env wrapped for latent MPC and the policy that plans on it, for an in-memory model;
+    with ``goal_head`` (a target head) the goal latent comes from the env's ``goal_target``."""
+    from torchrl_pcjepa.planning import LatentEnv, LatentMPC, TargetToLatent, make_planner, mpc_env
 
     policy = LatentMPC(make_planner(cfg.planner, LatentEnv(model, action_mean, action_std)), cfg.receding)
-    return mpc_env(env, policy), policy
+    return mpc_env(env, policy, None if goal_head is None else TargetToLatent(goal_head)), policy
 
 
 def _setup(ckpt, scene: str, cfg: EvalConfig):
-    key = (ckpt, scene, cfg.planner, cfg.policy, cfg.noise, cfg.dropout, cfg.scope)
+    key = (ckpt, scene, cfg.planner, cfg.policy, cfg.noise, cfg.dropout, cfg.scope, cfg.goal_ckpt)
     if key not in _WORKER:
         from torchrl_pcjepa.env import make_env
 
@@ -164,7 +179,12 @@ def _setup(ckpt, scene: str, cfg: EvalConfig):
             from torchrl_pcjepa.models import load_world_model
 
             wm = load_world_model(ckpt, env=env)
-            _WORKER[key] = mpc_policy(env, wm.model, wm.action_mean, wm.action_std, cfg)
+            head = None
+            if cfg.goal_ckpt is not None:
+                from torchrl_pcjepa.models.target import load_target_head
+
+                head = load_target_head(cfg.goal_ckpt, wm)
+            _WORKER[key] = mpc_policy(env, wm.model, wm.action_mean, wm.action_std, cfg, head)
     return _WORKER[key]
 
 
@@ -216,16 +236,20 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     if cfg.policy == "mpc":
         from torchrl_pcjepa.models import load_world_model
 
-        card = load_world_model(ckpt).card
-        if card["scene"] != ds.scene:
-            raise ValueError(f"checkpoint was trained on scene {card['scene']!r}, the dataset is {ds.scene!r}")
+        wm = load_world_model(ckpt)
+        if wm.card["scene"] != ds.scene:
+            raise ValueError(f"checkpoint was trained on scene {wm.card['scene']!r}, the dataset is {ds.scene!r}")
+        if cfg.goal_ckpt is not None:
+            from torchrl_pcjepa.models.target import load_target_head
+
+            load_target_head(cfg.goal_ckpt, wm)  # refuses another model's head before any episode
     if cfg.episodes > 1000:
         raise ValueError(f"{cfg.episodes} episodes per seed: at most 1000 (episode seeds are 1000·seed + index)")
     tasks = []
     for seed in cfg.seeds:
         for e, (s, g) in enumerate(start_goal_pairs(ds, seed, cfg.episodes, cfg.goal_offset)):
             tasks.append((seed, ds.frames["state"][s].numpy(), ds.frames["state"][g].numpy(), 1000 * seed + e))
-    identity = run_identity(ds, tasks, ckpt)
+    identity = run_identity(ds, tasks, ckpt, cfg.goal_ckpt)
     journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
         "scene": ds.scene, "data": str(Path(data).resolve()),
         "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg),
@@ -313,6 +337,7 @@ def _differences(theirs: dict, ours: dict) -> list[str]:
     diff = [k for k in ("scene", "config") if theirs.get(k) != ours.get(k)]
     mine, other = ours["identity"], theirs.get("identity") or {}
     names = {"weights_sha256": "model weights", "card_sha256": "model card",
+             "goal_weights_sha256": "target-head weights", "goal_card_sha256": "target-head card",
              "dataset_meta_sha256": "dataset", "tasks_sha256": "start-goal tasks"}
     return diff + [names[k] for k in mine if other.get(k) != mine[k]]
 
@@ -337,7 +362,8 @@ def _write(out: Path, summary: dict) -> None:
     ax.set_ylabel("success %")
     ax.set_ylim(0, 100)
     c = summary["config"]
-    ax.set_title(f"{summary['scene']}: {c['policy'] if c['policy'] == 'random' else c['planner']}, "
+    goal = ", goal from a 3-D target" if c.get("goal") == "target" else ""
+    ax.set_title(f"{summary['scene']}: {c['policy'] if c['policy'] == 'random' else c['planner']}{goal}, "
                  f"{c['episodes']} episodes per seed", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -2,7 +2,8 @@
 
 from torchrl_pcjepa.planning.cem import CEMConfig, LatentCEM
 from torchrl_pcjepa.planning.latent_env import LATENT_KEYS, LatentEnv, block_bounds
-from torchrl_pcjepa.planning.mpc import PLANNERS, GoalCloudToLatent, LatentHistory, LatentMPC, make_planner, mpc_env
+from torchrl_pcjepa.planning.mpc import (PLANNERS, GoalCloudToLatent, LatentHistory, LatentMPC, TargetToLatent,
+                                         make_planner, mpc_env)
 
 __all__ = ["CEMConfig", "LatentCEM", "LATENT_KEYS", "LatentEnv", "block_bounds", "PLANNERS", "GoalCloudToLatent",
-           "LatentHistory", "LatentMPC", "make_planner", "mpc_env"]
+           "LatentHistory", "LatentMPC", "TargetToLatent", "make_planner", "mpc_env"]

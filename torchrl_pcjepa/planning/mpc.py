@@ -34,9 +34,10 @@ from torchrl.objectives.value import TDLambdaEstimator
 
 from torchrl_pcjepa.planning.cem import CEMConfig, LatentCEM
 from torchrl_pcjepa.planning.latent_env import LATENT_KEYS, LatentEnv
-from torchrl_pcjepa.planning.window import WINDOW_KEYS, append, record_action, start
+from torchrl_pcjepa.planning.window import WINDOW_KEYS, append, newest, record_action, start
 
-__all__ = ["GoalCloudToLatent", "LatentHistory", "LatentMPC", "make_planner", "mpc_env", "PLANNERS"]
+__all__ = ["GoalCloudToLatent", "TargetToLatent", "LatentHistory", "LatentMPC", "make_planner", "mpc_env",
+           "PLANNERS"]
 
 PLANNERS = ("ours", "torchrl-cem", "mppi")
 
@@ -89,6 +90,79 @@ class GoalCloudToLatent(Transform):
 
     def transform_observation_spec(self, spec):
         spec["goal_latent"] = Unbounded(shape=(*spec.shape, self.latent_dim), device=spec.device)
+        return spec
+
+
+class TargetToLatent(Transform):
+    """Writes ``goal_latent`` from the commanded 3-D ``goal_target`` through a target-to-latent head.
+
+    The alternative to :class:`GoalCloudToLatent` in the same slot: the planner reads
+    ``goal_latent`` and never learns which transform wrote it. A head conditioned on the current
+    latent (``head.cfg.use_z``) reads the newest latent of the window :class:`LatentHistory` keeps,
+    so it sits after that transform, and recomputes the goal after every outer step: whenever the
+    policy replans, the goal reflects the current scene. The shortcut head samples from a noise
+    vector drawn from torch's global generator at reset and kept in the tensordict as
+    ``goal_noise`` for the episode, so one episode aims at one consistent latent.
+
+    Args:
+        head: a :class:`~torchrl_pcjepa.models.target.TargetHead` (:func:`load_target_head`).
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_pcjepa import make_env
+        >>> from torchrl_pcjepa.models import PointJEPA, preset
+        >>> from torchrl_pcjepa.models.target import TargetConfig, TargetHead
+        >>> jepa = PointJEPA(preset("cpu", "tworoom")).eval()
+        >>> head = TargetHead(TargetConfig(use_z=True, width=32, hidden=64, blocks=1), "tworoom", 96,
+        ...                   jepa.cfg.encoder.centre, jepa.cfg.encoder.scale)
+        >>> env = TransformedEnv(make_env("tworoom"), Compose(LatentHistory(jepa), TargetToLatent(head)))
+        >>> env.reset()["goal_latent"].shape
+        torch.Size([96])
+    """
+
+    def __init__(self, head) -> None:
+        self.use_z, self.sampled = head.cfg.use_z, head.cfg.head == "shortcut"
+        in_keys = ["goal_target"] + (["latent_history", "history_len"] if self.use_z else [])
+        super().__init__(in_keys=in_keys, out_keys=["goal_latent"] + (["goal_noise"] if self.sampled else []))
+        self.head = head.eval()
+        self.latent_dim = head.latent_dim
+
+    def _goal(self, td: TensorDictBase, noise: torch.Tensor | None) -> torch.Tensor:
+        if self.use_z and "latent_history" not in td.keys():
+            raise KeyError("a z_t-conditioned TargetToLatent reads the latent window: put LatentHistory "
+                           "before it (mpc_env does)")
+        z = newest(td["latent_history"], td["history_len"]) if self.use_z else None
+        param = next(self.head.parameters())
+        with torch.no_grad():
+            goal = self.head(td["goal_target"].to(param.device), None if z is None else z.to(param.device),
+                             None if noise is None else noise.to(param.device))
+        return goal.to(td["goal_target"].device)
+
+    def _reset(self, tensordict, tensordict_reset):
+        rows = _restarted(tensordict, tensordict_reset.batch_size)
+        shape = (*tensordict_reset.batch_size, self.latent_dim)
+        noise = torch.randn(shape) if self.sampled else None
+        part = tensordict_reset if rows is None else tensordict_reset[rows]
+        goal = self._goal(part, None if noise is None else (noise if rows is None else noise[rows]))
+        if rows is not None:  # rows outside the mask are left zero; the reset merge keeps their values
+            full = goal.new_zeros(shape)
+            full[rows] = goal
+            goal = full
+        if noise is not None:
+            tensordict_reset.set("goal_noise", noise)
+        return tensordict_reset.set("goal_latent", goal)
+
+    def _step(self, tensordict, next_tensordict):
+        noise = tensordict["goal_noise"] if self.sampled else None
+        if noise is not None:
+            next_tensordict.set("goal_noise", noise)
+        goal = self._goal(next_tensordict, noise) if self.use_z else tensordict["goal_latent"]
+        return next_tensordict.set("goal_latent", goal)
+
+    def transform_observation_spec(self, spec):
+        spec["goal_latent"] = Unbounded(shape=(*spec.shape, self.latent_dim), device=spec.device)
+        if self.sampled:
+            spec["goal_noise"] = Unbounded(shape=(*spec.shape, self.latent_dim), device=spec.device)
         return spec
 
 
@@ -216,14 +290,19 @@ class LatentMPC(TensorDictModuleBase):
         return td.set(("next", "plan_left"), (left - 1).reshape(*shape, 1))
 
 
-def mpc_env(env, policy: LatentMPC) -> TransformedEnv:
+def mpc_env(env, policy: LatentMPC, goal: Transform | None = None) -> TransformedEnv:
     """The real env (one env or a batch) with everything ``policy`` reads: block execution, episode
-    starts, the latent window, the goal latent and the policy's plan."""
+    starts, the latent window, the goal latent and the policy's plan.
+
+    ``goal`` writes ``goal_latent``: :class:`GoalCloudToLatent` of the policy's model (the default)
+    or a :class:`TargetToLatent`.
+    """
     jepa = policy.jepa
+    goal = GoalCloudToLatent(jepa) if goal is None else goal
     # Kept nested: a TransformedEnv given here (sensor degradations, say) stays the real env the
     # planner's parts sit on.
     return TransformedEnv(env, Compose(MultiAction(reward_aggregation="sum"), InitTracker(), LatentHistory(jepa),
-                                       GoalCloudToLatent(jepa), policy.make_tensordict_primer()), auto_unwrap=False)
+                                       goal, policy.make_tensordict_primer()), auto_unwrap=False)
 
 
 def make_planner(kind: str, env: LatentEnv, cfg: CEMConfig | None = None, seed: int | None = None,
