@@ -1,0 +1,63 @@
+"""The target-to-latent table of docs/goals.md (the paper's Table 4) from ``pcjepa eval`` outputs.
+
+    python scripts/goal_table.py --scene cube --eval-dir work/eval --reference work/eval/cube-goal-cloud-3x10 \
+        --random work/eval/cube-random-3x10 --out docs/goal_table_cube.md
+
+Reads the four evaluations ``scripts/target_heads.sh`` writes (``SCENE-target-{mlp,mlp-z,shortcut,
+shortcut-z}`` under ``--eval-dir``), checks that each ran on the reference's start-goal lists, and
+writes one row per head with its paired difference to goal-cloud planning, then the reference and
+Random.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from torchrl_pcjepa.analysis.stats import check_same_lists, load_eval, paired_comparison, paired_rates
+
+HEADS = (("MLP", False, "mlp"), ("Shortcut", False, "shortcut"), ("MLP", True, "mlp-z"), ("Shortcut", True, "shortcut-z"))
+# Paper Table 4, Point-LeWM columns (success %): MLP / shortcut without z_t, then with z_t, then the goal cloud.
+PAPER = {"pusht": (85.0, 83.2, 83.8, 84.8, 84.8), "cube": (65.2, 61.6, 66.0, 68.8, 65.4),
+         "tworoom": (87.4, 87.6, 88.4, 88.6, 87.2)}
+
+
+def table(scene: str, eval_dir: Path, reference: Path, random: Path) -> str:
+    ref, rnd = load_eval(reference), load_eval(random)
+    check_same_lists(ref, rnd)
+    paper = PAPER.get(scene, (None,) * 5)
+    lines = ["| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | paper (Point-LeWM) % |",
+             "|---|---|---|---|---|---|"]
+    for (name, use_z, folder), theirs in zip(HEADS, paper):
+        run = load_eval(eval_dir / f"{scene}-target-{folder}")
+        check_same_lists(run, ref)
+        r = paired_comparison(*paired_rates(run, ref))
+        p = "—" if r.p_ttest != r.p_ttest else ("< 0.001" if r.p_ttest < 0.001 else f"{r.p_ttest:.3f}")
+        lines.append(f"| {name} | {'✓' if use_z else '✗'} | {run['mean']:.1f} ± {run['sd']:.1f} | "
+                     f"{r.diff:+.1f} [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}] | {p} | "
+                     f"{'' if theirs is None else f'{theirs:.1f}'} |")
+    lines.append(f"| *goal cloud* (reference) | | {ref['mean']:.1f} ± {ref['sd']:.1f} | | | "
+                 f"{'' if paper[4] is None else f'{paper[4]:.1f}'} |")
+    lines.append(f"| Random | | {rnd['mean']:.1f} ± {rnd['sd']:.1f} | | | |")
+    lines.append(f"\n{len(ref['seeds'])} seeds × {ref['config']['episodes']} episodes, the same start-goal "
+                 f"lists in every row; {ref['solved_at_start_percent']:.1f} % of the pairs start solved.")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", required=True)
+    ap.add_argument("--eval-dir", type=Path, required=True, help="folder holding SCENE-target-* evaluations")
+    ap.add_argument("--reference", type=Path, required=True, help="goal-cloud evaluation on the same lists")
+    ap.add_argument("--random", type=Path, required=True, help="Random's evaluation on the same lists")
+    ap.add_argument("--out", type=Path, default=None, help="markdown file to write")
+    args = ap.parse_args()
+    text = table(args.scene, args.eval_dir, args.reference, args.random)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
