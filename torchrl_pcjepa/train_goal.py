@@ -149,7 +149,7 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
     epoch, best = 0, None
     state_path, log_path = out / "trainer.pt", out / "log.jsonl"
     if resume and state_path.exists():
-        saved = torch.load(state_path, weights_only=False)
+        saved = torch.load(state_path, weights_only=True)
         if saved["config"] != cfg.to_dict() or saved["key"] != key or saved["episodes"] != chosen.tolist():
             raise ValueError(f"--resume: {out} was started with another head, world model or dataset")
         head.load_state_dict(saved["head"])
