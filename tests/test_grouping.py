@@ -158,3 +158,28 @@ def test_bad_arguments_are_refused():
 
 def test_docstring_examples():
     assert doctest.testmod(grouping, extraglobs={"torch": torch}).failed == 0
+
+
+def test_a_random_fps_start_draws_other_centres_by_seed_and_only_when_asked():
+    g = torch.Generator().manual_seed(0)
+    cloud = torch.rand(2, 400, 3, generator=g)
+    first = group(cloud, 16, 0.3, 8, seed=5)[0]
+    a, b = group(cloud, 16, 0.3, 8, seed=5, random_start=True)[0], group(cloud, 16, 0.3, 8, seed=6, random_start=True)[0]
+    assert torch.equal(group(cloud, 16, 0.3, 8, seed=6)[0], first)  # the seed draws balls, not centres
+    assert not torch.equal(a, first) and not torch.equal(a, b)
+    assert torch.equal(a, group(cloud, 16, 0.3, 8, seed=5, random_start=True)[0])
+    with pytest.raises(ValueError, match="outside"):
+        farthest_point_sample(*pack_valid(cloud), 4, torch.tensor([0, 400]))
+
+
+def test_the_encoder_draws_fps_starts_only_while_training_when_configured():
+    from conftest import tiny_config
+    from torchrl_pcjepa.models import PointJEPA
+
+    cfg = tiny_config("tworoom")
+    cfg.train.fps_start = "random"
+    jepa = PointJEPA(cfg)
+    assert jepa.encoder.random_fps and not PointJEPA(tiny_config("tworoom")).encoder.random_fps
+    cloud = torch.rand(1, 500, 3) * torch.tensor([2.0, 2.0, 0.3]) + torch.tensor([3.0, -1.0, -0.5])
+    jepa.eval()
+    assert torch.equal(jepa.encode(cloud), jepa.encode(cloud))  # evaluation: the first point, always

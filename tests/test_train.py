@@ -67,6 +67,19 @@ def test_resume_continues_exactly_where_the_checkpoint_left(reacher_ds, tmp_path
     assert steps("cut") == steps("whole") and 99 not in [json.loads(x)["epoch"] for x in log.read_text().splitlines()]
 
 
+def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(reacher_ds, tmp_path):
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "old", max_steps=3, **kw)
+    state = torch.load(tmp_path / "old" / "trainer.pt", weights_only=True)
+    del state["config"]["train"]["fps_start"]  # as a trainer.pt written before the option
+    torch.save(state, tmp_path / "old" / "trainer.pt")
+    assert train(_cfg(), reacher_ds.folder, tmp_path / "old", resume=True, **kw)["step"] == 6
+    other = _cfg()
+    other.train.fps_start = "random"
+    with pytest.raises(ValueError, match="another configuration"):
+        train(other, reacher_ds.folder, tmp_path / "old", resume=True, **kw)
+
+
 def test_a_dataset_of_another_scene_is_refused(reacher_ds, tmp_path):
     with pytest.raises(ValueError, match="recorded on scene 'reacher', not 'tworoom'"):
         train(tiny_config("tworoom"), reacher_ds.folder, tmp_path / "x", progress=False)

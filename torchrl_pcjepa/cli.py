@@ -77,7 +77,8 @@ def _cmd_train(args) -> None:
 
     meta = open_dataset(args.data).meta
     cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
-    for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision"):
+    for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
+                 "fps_start"):
         if getattr(args, name) is not None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
@@ -287,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps-per-epoch", dest="steps_per_epoch", type=COUNT,
                    help="optimiser steps per epoch (None: one pass over the training windows)")
     t.add_argument("--seed", type=NATURAL, help="seed of the initialisation and the window draws (None: the preset's)")
+    t.add_argument("--fps-start", dest="fps_start", choices=("first", "random"),
+                   help="where FPS starts while training (None: the preset's, 'first' as the paper; 'random' "
+                   "shows the encoder many centre sets of each scan)")
     t.add_argument("--max-steps", type=COUNT, default=None,
                    help="stop after this many steps in all, keeping the learning-rate schedule of --epochs")
     t.set_defaults(func=_cmd_train)

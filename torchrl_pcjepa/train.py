@@ -177,7 +177,8 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         print(f"--resume: {out} holds no trainer.pt (no checkpoint was completed); starting from step 0",
               file=sys.stderr)
     if saved is not None:
-        if saved["config"] != cfg.to_dict():
+        # Through from_dict, so that a run saved before a setting existed compares with its default.
+        if WorldModelConfig.from_dict(saved["config"]).to_dict() != cfg.to_dict():
             raise ValueError(f"--resume: {out} was started with another configuration")
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["optimizer"])

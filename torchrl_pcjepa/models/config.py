@@ -111,6 +111,10 @@ class TrainConfig:
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
     seed: int = 0
+    # Where FPS starts while training: "first" (the lexicographically smallest point, SPEC §3) or
+    # "random" (another valid point per cloud and call, so the encoder sees many centre sets of a
+    # scan). Evaluation always starts at the first point.
+    fps_start: str = "first"
 
 
 @dataclass

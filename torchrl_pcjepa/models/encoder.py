@@ -73,7 +73,8 @@ class PointEncoder(nn.Module):
     """``point_cloud (B, N, 3)`` in the sensor frame → ``latent (B, D)``.
 
     Ball-query sampling is seeded: in eval mode always with ``eval_seed`` (a cloud always encodes the
-    same way, whatever the order of its points); in training mode with a fresh seed per call.
+    same way, whatever the order of its points); in training mode with a fresh seed per call, which
+    with ``random_fps`` also draws where each cloud's FPS starts.
 
     Examples:
         >>> from torchrl_pcjepa.models.config import preset
@@ -86,6 +87,7 @@ class PointEncoder(nn.Module):
     def __init__(self, cfg: EncoderConfig, eval_seed: int = 0) -> None:
         super().__init__()
         self.cfg, self.eval_seed = cfg, eval_seed
+        self.random_fps = False  # set by PointJEPA from its training configuration
         self.register_buffer("centre", torch.tensor(cfg.centre, dtype=torch.float32))
         self.register_buffer("calls", torch.zeros((), dtype=torch.int64), persistent=False)
         self.tokenizer = Tokenizer(cfg.tokenizer_hidden, cfg.width)
@@ -102,7 +104,8 @@ class PointEncoder(nn.Module):
         seed = self.eval_seed if not self.training else int(self.calls) + 1
         if self.training:
             self.calls += 1
-        centres, groups = group(cloud.detach().float().cpu(), c.tokens, c.radius, c.group_size, seed)
+        centres, groups = group(cloud.detach().float().cpu(), c.tokens, c.radius, c.group_size, seed,
+                                random_start=self.training and self.random_fps)
         centres, groups = centres.to(cloud.device), groups.to(cloud.device)
         offsets = (groups - centres.unsqueeze(-2)) / c.scale
         norm_centres = (centres - self.centre) / c.scale

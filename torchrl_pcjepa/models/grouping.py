@@ -89,12 +89,15 @@ def _lex_less(p, i, j):
 
 
 @numba.njit(cache=True)
-def _fps_cloud(p, n, k, out):
-    """FPS over ``p[:n]`` into ``out (k,)``; indices repeat cyclically once all ``n`` are taken."""
-    cur = 0
-    for i in range(1, n):
-        if _lex_less(p, i, cur):
-            cur = i
+def _fps_cloud(p, n, k, out, start):
+    """FPS over ``p[:n]`` into ``out (k,)`` from point ``start`` (−1: the lexicographically smallest);
+    indices repeat cyclically once all ``n`` are taken."""
+    cur = start
+    if cur < 0:
+        cur = 0
+        for i in range(1, n):
+            if _lex_less(p, i, cur):
+                cur = i
     mind = np.full(n, np.inf, np.float32)
     for j in range(min(k, n)):
         out[j] = cur
@@ -114,22 +117,24 @@ def _fps_cloud(p, n, k, out):
 
 
 @numba.njit(cache=True, parallel=True)
-def _fps_batch(points, lengths, k, out):
+def _fps_batch(points, lengths, k, out, starts):
     """:func:`_fps_cloud` of every cloud of ``points (B, M, 3)``, the clouds spread over threads."""
     for b in numba.prange(points.shape[0]):
-        _fps_cloud(points[b], lengths[b], k, out[b])
+        _fps_cloud(points[b], lengths[b], k, out[b], starts[b])
 
 
-def farthest_point_sample(points: Tensor, lengths: Tensor, k: int) -> Tensor:
+def farthest_point_sample(points: Tensor, lengths: Tensor, k: int, starts: Tensor | None = None) -> Tensor:
     """Deterministic, order-invariant farthest point sampling of ``k`` centres per cloud.
 
-    Starts at the lexicographically smallest valid point; each next centre is the valid point with
-    the largest squared (float32) distance to the centres so far, exact ties going to the
-    lexicographically smaller point. With fewer than ``k`` valid points the indices repeat cyclically.
+    Starts at the lexicographically smallest valid point (or at ``starts``, one index per cloud);
+    each next centre is the valid point with the largest squared (float32) distance to the centres
+    so far, exact ties going to the lexicographically smaller point. With fewer than ``k`` valid
+    points the indices repeat cyclically.
 
     Args:
         points, lengths: as returned by :func:`pack_valid`.
         k: centres per cloud.
+        starts: ``(B,)`` first centre of each cloud, or None.
 
     Returns:
         ``(B, k)`` int64 indices into ``points``.
@@ -143,12 +148,15 @@ def farthest_point_sample(points: Tensor, lengths: Tensor, k: int) -> Tensor:
         raise ValueError(f"k must be positive, got {k}")
     out = np.empty((points.shape[0], k), np.int64)
     p, n = _np_points(points), lengths.numpy()
+    first = np.full(len(n), -1, np.int64) if starts is None else np.asarray(starts, np.int64)
+    if starts is not None and ((first < 0) | (first >= n)).any():
+        raise ValueError(f"FPS starts {first.tolist()} lie outside the clouds' {n.tolist()} valid points")
     # one cloud runs on this thread: in a one-iteration parallel region numba's OpenMP worker spins
     # idle, and on a busy 2-core machine that made FPS of one 8000-point scan 3x slower (7.5 ms, 2.3 ms)
     if len(n) == 1:
-        _fps_cloud(p[0], n[0], k, out[0])
+        _fps_cloud(p[0], n[0], k, out[0], first[0])
     else:
-        _fps_batch(p, n, k, out)
+        _fps_batch(p, n, k, out, first)
     return torch.from_numpy(out)
 
 
@@ -296,12 +304,14 @@ def ball_query(points: Tensor, lengths: Tensor, centres: Tensor, radius: float, 
 
 
 def group(clouds: Tensor, k: int, radius: float, n_samples: int = 32,
-          seed: int = 0) -> tuple[Tensor, Tensor]:
+          seed: int = 0, random_start: bool = False) -> tuple[Tensor, Tensor]:
     """Tokenize raw scans: drop misses, take ``k`` FPS centres and ``n_samples`` ball neighbours each.
 
     Args:
         clouds: ``(B, N, 3)`` (or one ``(N, 3)``) sensor-frame points with misses at ``-1``.
         k, radius, n_samples, seed: see :func:`farthest_point_sample` and :func:`ball_query`.
+        random_start: start each cloud's FPS at a valid point drawn by ``seed`` instead of the
+            lexicographically smallest (a training augmentation: the same scan, another set of centres).
 
     Returns:
         ``centres (B, k, 3)`` and ``neighbours (B, k, n_samples, 3)``, float32 absolute coordinates
@@ -317,7 +327,10 @@ def group(clouds: Tensor, k: int, radius: float, n_samples: int = 32,
         True
     """
     points, lengths = pack_valid(clouds)
-    idx = farthest_point_sample(points, lengths, k)
+    starts = None
+    if random_start:
+        starts = torch.from_numpy(np.random.default_rng(seed).integers(0, lengths.numpy()))
+    idx = farthest_point_sample(points, lengths, k, starts)
     nbr = ball_query(points, lengths, idx, radius, n_samples, seed)
     p, rows = points.numpy(), np.arange(len(points))[:, None]  # numpy, as in pack_valid
     centres = torch.from_numpy(p[rows, idx.numpy()])

@@ -48,6 +48,7 @@ class PointJEPA(nn.Module):
         if p.width != e.latent:
             raise ValueError(f"predictor width {p.width} must equal the encoder latent {e.latent}")
         self.encoder = PointEncoder(e)
+        self.encoder.random_fps = cfg.train.fps_start == "random"
         self.projector = Projector(e.latent, p.projector_hidden)
         self.action_embed = ActionEmbedder(p.action_dim, p.action_conv, p.action_hidden, p.width)
         self.predictor = Predictor(p, max_frames=max(cfg.train.window, p.context))
