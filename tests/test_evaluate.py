@@ -111,6 +111,18 @@ def test_a_killed_evaluation_resumes_from_its_journal(ds, tmp_path, monkeypatch)
                  progress=False)
 
 
+def test_a_journal_written_before_a_setting_existed_still_resumes(ds, tmp_path):
+    cfg = EvalConfig(seeds=(0,), episodes=2, policy="random")
+    first = evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)
+    path = tmp_path / "a" / "episodes.jsonl"
+    header, *rest = path.read_text().splitlines(keepends=True)
+    old = json.loads(header)
+    for key in ("goal", "goal_ckpt"):  # as written before goals from targets
+        del old["config"][key]
+    path.write_text(json.dumps(old) + "\n" + "".join(rest))
+    assert evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)["per_seed"] == first["per_seed"]
+
+
 def test_seeds_default_to_the_papers_and_parse_counts_and_lists():
     from torchrl_pcjepa.evaluate import PAPER_SEEDS, parse_seeds
 

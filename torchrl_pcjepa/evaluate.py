@@ -334,12 +334,19 @@ class _Journal:
 def _differences(theirs: dict, ours: dict) -> list[str]:
     """What makes two journal headers different runs: the scene, the configuration and every
     content hash (a journal without hashes predates them and cannot prove it is the same run)."""
-    diff = [k for k in ("scene", "config") if theirs.get(k) != ours.get(k)]
+    diff = ["scene"] * (theirs.get("scene") != ours.get("scene"))
+    diff += ["config"] * (_with_defaults(theirs.get("config") or {}) != _with_defaults(ours["config"]))
     mine, other = ours["identity"], theirs.get("identity") or {}
     names = {"weights_sha256": "model weights", "card_sha256": "model card",
              "goal_weights_sha256": "target-head weights", "goal_card_sha256": "target-head card",
              "dataset_meta_sha256": "dataset", "tasks_sha256": "start-goal tasks"}
     return diff + [names[k] for k in mine if other.get(k) != mine[k]]
+
+
+def _with_defaults(config: dict) -> dict:
+    """A journal's configuration with the defaults of settings added since it was written."""
+    defaults = json.loads(json.dumps(asdict(EvalConfig())))
+    return {**{k: v for k, v in defaults.items() if k not in config}, **config}
 
 
 def _write(out: Path, summary: dict) -> None:
