@@ -12,16 +12,18 @@ scene=${1:?usage: scripts/reproduce.sh tworoom|cube [WORK_DIR]}
 work=${2:-work}
 episodes_per_seed=${EPISODES:-50}
 case "$scene" in
-  tworoom) episodes=2000 schedule=16 ;;
-  cube) episodes=400 schedule=12 ;;
+  # Two-Room: FPS starts at random points while training (docs/deviations.md); 16 simulated
+  # episodes per epoch choose best.json.
+  tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
+  cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
   *) echo "no shipped model for scene $scene" >&2; exit 2 ;;
 esac
 data="$work/data/$scene" run="$work/runs/$scene-point-lewm"
 pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
 # --resume continues a killed run (and starts one that has no trainer state yet).
+# shellcheck disable=SC2086
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model point-lewm --data "$data" --out "$run" \
-    --preset cpu --epochs 3 --steps-per-epoch 150 --schedule-epochs "$schedule" --max-steps 300 \
-    --monitor-episodes 8 --seed 0 --resume
+    --preset cpu --steps-per-epoch 150 --max-steps 300 $train --resume
 # The checkpoint that planned best in training, under the name the project ships it as.
 ckpt="$work/checkpoints/$scene-point-lewm-cpu"
 python -c "import sys; from torchrl_pcjepa.models import copy_world_model; copy_world_model(*sys.argv[1:])" \

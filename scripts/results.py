@@ -4,13 +4,15 @@
                               --pair tworoom work/eval/tworoom-point-lewm work/eval/tworoom-random --out docs
 
 Each ``--pair SCENE MODEL RANDOM`` names a model's evaluation and Random's on the same start-goal
-lists (checked as ``pcjepa compare`` checks them). Writes ``results_table.md`` (our success beside
+lists (checked as ``pcjepa compare`` checks them). A model is named by the card in ``checkpoints/``
+whose weights it evaluated (matched by SHA-256), wherever the evaluated file lay. Writes ``results_table.md`` (our success beside
 the paper's Table 2, with the paired comparison against Random) and ``results.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,15 @@ PAPER_RANDOM = {"tworoom": 25.2, "reacher": 10.8, "pusht": 2.4, "cube": 46.0}
 TITLES = {"tworoom": "Two-Room", "reacher": "Reacher3D", "pusht": "Push-T", "cube": "Cube"}
 
 
+def shipped_name(evaluation: dict, folder: Path = Path("checkpoints")) -> str:
+    """The shipped card whose weights the evaluation ran (by SHA-256), else the evaluated file's name."""
+    sha = (evaluation.get("identity") or {}).get("weights_sha256")
+    for card in sorted(folder.glob("*.json")):
+        if sha is not None and json.loads(card.read_text()).get("weights_sha256") == sha:
+            return card.name
+    return Path(evaluation.get("checkpoint") or "?").name
+
+
 def rows(pairs) -> list[dict]:
     out = []
     for scene, model_dir, random_dir in pairs:
@@ -31,7 +42,7 @@ def rows(pairs) -> list[dict]:
         if model["scene"] != scene:
             raise ValueError(f"{model_dir} evaluates scene {model['scene']!r}, not {scene!r}")
         r = paired_comparison(*paired_rates(model, random))
-        out.append({"scene": scene, "model": Path(model.get("checkpoint") or "?").name, "ours": r.mean_a,
+        out.append({"scene": scene, "model": shipped_name(model), "ours": r.mean_a,
                     "ours_sd": model["sd"], "random": r.mean_b, "random_sd": random["sd"], "diff": r.diff,
                     "ci95": r.ci95, "p": r.p_ttest, "seeds": r.n, "episodes": model["config"]["episodes"],
                     "solve": model.get("solve_seconds_mean")})

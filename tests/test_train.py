@@ -138,11 +138,14 @@ def test_init_from_starts_from_saved_weights_with_a_fresh_schedule(reacher_ds, t
     saved = load_world_model(tmp_path / "a" / "model.json").model.state_dict()
     cfg = _cfg()
     cfg.train.lr = 0.0  # the weights stay where they were loaded
-    train(cfg, reacher_ds.folder, tmp_path / "b", init_from=tmp_path / "a" / "model.json", max_steps=1, **kw)
-    state = torch.load(tmp_path / "b" / "trainer.pt", weights_only=True)
-    assert state["step"] == 1 and state["scheduler"]["last_epoch"] == 1
-    assert all(torch.equal(state["model"][k], v) for k, v in saved.items() if "running" not in k
-               and "num_batches" not in k)
+    # --resume on a folder without trainer state starts the continuation (as reproduce.sh runs it)
+    for run, resume in (("b", False), ("b-resumed", True)):
+        train(cfg, reacher_ds.folder, tmp_path / run, init_from=tmp_path / "a" / "model.json", max_steps=1,
+              resume=resume, **kw)
+        state = torch.load(tmp_path / run / "trainer.pt", weights_only=True)
+        assert state["step"] == 1 and state["scheduler"]["last_epoch"] == 1
+        assert all(torch.equal(state["model"][k], v) for k, v in saved.items() if "running" not in k
+                   and "num_batches" not in k)
     other = tiny_config("reacher")
     other.encoder.depth = 2
     with pytest.raises(ValueError, match="configuration differs"):

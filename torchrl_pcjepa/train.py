@@ -162,7 +162,10 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
     if schedule < total:
         raise ValueError(f"schedule_epochs {t.schedule_epochs} is shorter than the {t.epochs} epochs run")
     model = PointJEPA(cfg).to(device)
-    if init_from is not None and not resume:
+    saved = _state(out / "trainer.pt") if resume else None
+    # With --resume the run's own state wins; --init-from applies when there is none yet, so one
+    # command both starts a continuation and resumes it after a kill.
+    if init_from is not None and saved is None:
         init = load_world_model(init_from)
         if _model_parts(init.card["config"]) != _model_parts(cfg.to_dict()):
             raise ValueError(f"--init-from {init_from}: that model's configuration differs from this run's "
@@ -171,7 +174,6 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
     opt = torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(schedule, t.warmup))
     step, best = 0, None
-    saved = _state(out / "trainer.pt") if resume else None
     if resume and saved is None and rank == 0:
         # A kill before the first trainer.pt was complete leaves nothing to resume: start over.
         print(f"--resume: {out} holds no trainer.pt (no checkpoint was completed); starting from step 0",
