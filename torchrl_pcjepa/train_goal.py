@@ -161,8 +161,7 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
         torch.set_rng_state(saved["torch_rng"])
         epoch, best = saved["epoch"], saved["best"]
     if log_path.exists():  # rows of epochs the checkpoint never saved go
-        kept = [line for line in log_path.read_text().splitlines()
-                if line.strip().startswith("{") and _row_epoch(line) is not None and _row_epoch(line) <= epoch]
+        kept = [line for line in log_path.read_text().splitlines() if (_row_epoch(line) or epoch + 1) <= epoch]
         atomic_write(log_path, lambda tmp: tmp.write_text("".join(line + "\n" for line in kept)))
     jitter = torch.zeros(head.target_dim)
     jitter[:head.positions] = cfg.jitter
@@ -205,9 +204,10 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
 
 
 def _row_epoch(line: str):
+    """A log row's epoch, or None for a line a kill cut short."""
     try:
         return json.loads(line).get("epoch")
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, AttributeError):
         return None
 
 
