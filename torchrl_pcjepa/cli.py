@@ -73,17 +73,26 @@ def _cmd_resense(args) -> None:
 def _cmd_train(args) -> None:
     from torchrl_pcjepa.data.dataset import open_dataset
     from torchrl_pcjepa.models.config import preset
+    from torchrl_pcjepa.models.token_wm import TOKEN_KINDS, token_preset
     from torchrl_pcjepa.train import train
 
     meta = open_dataset(args.data).meta
-    cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
+    if args.model in TOKEN_KINDS:
+        if args.fps_start is not None:
+            raise SystemExit("--fps-start applies to the point models; token models have no FPS")
+        cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
+                           args.backbone_features)
+    elif args.backbone is not None:
+        raise SystemExit("--backbone applies to --model frozen-wm")
+    else:
+        cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start"):
         if getattr(args, name) is not None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
                 max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
-                monitor_episodes=args.monitor_episodes)
+                monitor_episodes=args.monitor_episodes, token_cache=args.token_cache)
     out = Path(args.out)
     signals = ", ".join(f"{k} {row[k]:.3g}" for k in ("val_pred", "open_loop_error", "success") if k in row)
     print(f"trained to step {row.get('step', '?')}" + (f" ({signals})" if signals else "") +
@@ -262,10 +271,16 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--workers", type=COUNT, default=2, help="processes")
     rs.set_defaults(func=_cmd_resense)
 
-    t = command("train", help="train Point-LeWM or Point-Delta-JEPA on a dataset folder "
-                                     "(under torchrun for several processes)")
-    t.add_argument("--model", choices=["point-lewm", "point-delta-jepa"], required=True,
-                   help="SIGReg (LeWM) or action-reconstruction (Delta-JEPA) objective")
+    t = command("train", help="train a world model on a dataset folder (under torchrun for several processes)")
+    t.add_argument("--model", choices=["point-lewm", "point-delta-jepa", "vox-wm", "frozen-wm"], required=True,
+                   help="point encoder with the SIGReg (LeWM) or action-reconstruction (Delta-JEPA) objective, "
+                   "or a token predictor over frozen voxel statistics (Vox-WM) or a frozen backbone's features")
+    t.add_argument("--backbone", default=None,
+                   help="frozen-wm: 'module:factory' returning the frozen per-point network (coordinates → features)")
+    t.add_argument("--backbone-features", dest="backbone_features", type=NATURAL, default=0,
+                   help="frozen-wm: the backbone's feature width (Utonia: 576)")
+    t.add_argument("--token-cache", dest="token_cache", default=None,
+                   help="token models: folder caching every frame's grid (default: OUT/tokens)")
     t.add_argument("--data", required=True, help="dataset folder (pcjepa collect or resense)")
     t.add_argument("--out", required=True, help="run folder: model.json/.safetensors, trainer.pt, log")
     t.add_argument("--preset", choices=["cpu", "paper"], default="cpu",

@@ -1,4 +1,9 @@
-"""Offline training of Point-LeWM and Point-Delta-JEPA on a dataset folder (SPEC §5).
+"""Offline training of the world models on a dataset folder (SPEC §5, §6).
+
+Point-LeWM and Point-Delta-JEPA train end to end on windows of clouds. The token models (Vox-WM,
+frozen-wm) fit their canonical frame on the dataset's scans, compute every frame's frozen grid once
+into a resumable cache (``out/tokens`` unless ``token_cache`` names a shared one), and train only
+the predictor on windows of those grids.
 
 AdamW with 1 % linear warmup then cosine decay over ``schedule_epochs`` (the run may stop earlier,
 at ``epochs``), gradient clipping, bf16 autocast (``TrainConfig.precision``), tqdm progress. Every
@@ -23,18 +28,21 @@ import pickle
 import sys
 import time
 from contextlib import nullcontext
+from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
 from torchrl_pcjepa.atomic import atomic_write
-from torchrl_pcjepa.data.dataset import open_dataset
-from torchrl_pcjepa.data.windows import TrainingWindows
-from torchrl_pcjepa.data.windows import split_episodes
-from torchrl_pcjepa.models.checkpoint import load_world_model, save_world_model
+from torchrl_pcjepa.data.dataset import ranges_to_cloud, open_dataset
+from torchrl_pcjepa.data.latents import encode_rows
+from torchrl_pcjepa.data.windows import LatentWindows, TrainingWindows, split_episodes
+from torchrl_pcjepa.models.checkpoint import build_world_model, config_from_dict, load_world_model, save_world_model
 from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
+from torchrl_pcjepa.models.token_wm import TokenWorldModelConfig, fit_canonical_frame
 from torchrl_pcjepa.models.objectives import sigreg
 from torchrl_pcjepa.monitor import PlanningMonitor
 from torchrl_pcjepa.progress import progress_bar
@@ -69,7 +77,7 @@ def collapse_monitor(z: torch.Tensor) -> dict:
             "sigreg": float(sigreg(z, generator=g)), "effective_rank": effective_rank(z)}
 
 
-def calibrated(model: PointJEPA, windows: TrainingWindows, batches: int = 8) -> PointJEPA:
+def calibrated(model, windows: TrainingWindows, batches: int = 8):
     """A copy in eval mode whose BatchNorm statistics are recomputed on ``batches`` training batches.
 
     The projectors' running averages lag the batch statistics while the encoder still moves (at the
@@ -78,6 +86,8 @@ def calibrated(model: PointJEPA, windows: TrainingWindows, batches: int = 8) -> 
     states are restored afterwards, so training continues unchanged.
     """
     m = copy.deepcopy(model)
+    if not any(isinstance(bn, torch.nn.modules.batchnorm._BatchNorm) for bn in m.modules()):
+        return m.eval()  # a token model: nothing to calibrate
     for bn in m.modules():
         if isinstance(bn, torch.nn.modules.batchnorm._BatchNorm):
             bn.reset_running_stats()
@@ -128,17 +138,19 @@ def _score(row: dict) -> tuple:
     return (row.get("success", 0.0), -row.get("open_loop_error", math.inf))
 
 
-def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | None = None,
-          max_steps: int | None = None, val_batches: int = 4, checkpoint_every: int = 200,
-          progress: bool = True, init_from=None, monitor_pairs: int = 16,
-          monitor_episodes: int = 8) -> dict:
+def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool = False,
+          device: str | None = None, max_steps: int | None = None, val_batches: int = 4,
+          checkpoint_every: int = 200, progress: bool = True, init_from=None, monitor_pairs: int = 16,
+          monitor_episodes: int = 8, token_cache=None) -> dict:
     """Train ``cfg`` on the dataset folder ``data`` into the run folder ``out``; return the last log row.
 
     ``max_steps`` stops early (the schedule still spans the whole run), for tests and smoke runs.
     ``init_from`` (a model card) starts from that model's weights, with a fresh optimiser and
     schedule, for a run that continues a committed checkpoint whose trainer state is gone.
     ``monitor_pairs`` validation pairs (0: no planning signals) and ``monitor_episodes`` simulated
-    protocol episodes per epoch choose the ``best`` checkpoint.
+    protocol episodes per epoch choose the ``best`` checkpoint. ``token_cache``: where a token
+    model's per-frame grids are cached (default ``out/tokens``; one cache serves every run on the
+    same dataset and grid).
     """
     rank, world = _distributed()
     device = torch.device(device or (f"cuda:{rank % torch.cuda.device_count()}"
@@ -153,15 +165,25 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
     if (out / "trainer.pt").exists() and not resume:
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose "
                               "another --out")
+    token = isinstance(cfg, TokenWorldModelConfig)
+    if token and not cfg.tokens.fitted:
+        cfg = fit_canonical_frame(cfg, _spread_clouds(ds))
     torch.manual_seed(t.seed + rank)
-    windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
-    val = TrainingWindows(ds, t.window, "val", t.batch_size, t.val_fraction, t.seed)
+    model = build_world_model(cfg).to(device)
+    if token:
+        grids = encode_rows(model, ds, np.arange(len(ds)), token_cache or out / "tokens",
+                            {"model": cfg.model, "tokens": asdict(cfg.tokens), "dataset": str(ds.folder)},
+                            progress=progress and rank == 0)
+        windows = LatentWindows(ds, grids, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
+        val = LatentWindows(ds, grids, t.window, "val", t.batch_size, t.val_fraction, t.seed)
+    else:
+        windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
+        val = TrainingWindows(ds, t.window, "val", t.batch_size, t.val_fraction, t.seed)
     steps_per_epoch = t.steps_per_epoch or max(1, len(windows.sampler) // (t.batch_size * world))
     total = t.epochs * steps_per_epoch
     schedule = (t.schedule_epochs or t.epochs) * steps_per_epoch
     if schedule < total:
         raise ValueError(f"schedule_epochs {t.schedule_epochs} is shorter than the {t.epochs} epochs run")
-    model = PointJEPA(cfg).to(device)
     saved = _state(out / "trainer.pt") if resume else None
     # With --resume the run's own state wins; --init-from applies when there is none yet, so one
     # command both starts a continuation and resumes it after a kill.
@@ -180,7 +202,7 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
               file=sys.stderr)
     if saved is not None:
         # Through from_dict, so that a run saved before a setting existed compares with its default.
-        if WorldModelConfig.from_dict(saved["config"]).to_dict() != cfg.to_dict():
+        if config_from_dict(saved["config"]).to_dict() != cfg.to_dict():
             raise ValueError(f"--resume: {out} was started with another configuration")
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["optimizer"])
@@ -190,7 +212,8 @@ def train(cfg: WorldModelConfig, data, out, resume: bool = False, device: str | 
         sampler_rng, torch_rng = saved["rngs"][rank]
         windows.sampler.generator.set_state(sampler_rng)
         torch.set_rng_state(torch_rng)
-        model.encoder.calls.fill_(saved["encoder_calls"])
+        if isinstance(model, PointJEPA):
+            model.encoder.calls.fill_(saved["encoder_calls"])
         step = saved["step"]
         best = tuple(saved["best"]) if saved.get("best") is not None else None
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
@@ -271,6 +294,12 @@ def _validate(model, val, batches, device, autocast) -> dict:
     return {**{f"val_{k}": v for k, v in sums.items()}, **collapse_monitor(torch.cat(zs))}
 
 
+def _spread_clouds(ds, frames: int = 64) -> torch.Tensor:
+    """``frames`` scans spread evenly over the dataset: what a token model's canonical frame is fitted on."""
+    rows = torch.linspace(0, len(ds) - 1, min(frames, len(ds))).long()
+    return ranges_to_cloud(ds.frames["ranges"][rows], ds.directions())
+
+
 def _gather(obj, world: int) -> list:
     """Every rank's ``obj``, in rank order (each process samples its own windows)."""
     if world == 1:
@@ -303,6 +332,7 @@ def _checkpoint(out, model, calib, opt, sched, rngs, ds, cfg, step, best) -> Non
     save_world_model(out / "model", calib, ds.meta.action_mean, ds.meta.action_std,
                      step=step, dataset=str(ds.folder))
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-             "rngs": rngs, "encoder_calls": int(model.encoder.calls), "step": step,
+             "rngs": rngs, "step": step,
+             "encoder_calls": int(model.encoder.calls) if isinstance(model, PointJEPA) else 0,
              "config": cfg.to_dict(), "best": None if best is None else list(best)}
     atomic_write(out / "trainer.pt", lambda tmp: torch.save(state, tmp))

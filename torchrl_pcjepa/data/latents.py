@@ -39,7 +39,8 @@ def encode_rows(model, ds, rows: np.ndarray, cache, key: dict, batch_size: int =
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     rows_sha1 = hashlib.sha1(np.asarray(rows, np.int64).tobytes()).hexdigest()
-    key = {**key, "rows": len(rows), "rows_sha1": rows_sha1, "chunk": chunk}
+    # Through JSON, as the stored key was: tuples and lists then compare equal.
+    key = json.loads(json.dumps({**key, "rows": len(rows), "rows_sha1": rows_sha1, "chunk": chunk}))
     key_file = cache / "key.json"
     if key_file.exists():
         theirs = json.loads(key_file.read_text())

@@ -15,7 +15,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 
 from torchrl_pcjepa.data.dataset import Dataset, DatasetError, ranges_to_cloud
 
-__all__ = ["FRAMESKIP", "WindowSampler", "split_episodes", "TrainingWindows"]
+__all__ = ["FRAMESKIP", "WindowSampler", "split_episodes", "TrainingWindows", "LatentWindows"]
 
 FRAMESKIP = 5
 
@@ -137,3 +137,29 @@ class TrainingWindows:
         """The 5 raw actions after each frame row, concatenated: ``(B, T, 5·A)``."""
         idx = rows[..., None] + torch.arange(self.frameskip)
         return self.dataset.frames["action"][idx.reshape(-1)].reshape(*rows.shape, -1)
+
+
+class LatentWindows(TrainingWindows):
+    """Windows of precomputed per-frame latents ``latent (B, T, D)`` in place of clouds: the frozen
+    token grids of Vox-WM and frozen-wm, computed once for every row of the dataset.
+
+    Examples:
+        >>> grids = encode_rows(model, ds, np.arange(len(ds)), "runs/vox/tokens", key)  # doctest: +SKIP
+        >>> LatentWindows(ds, grids, steps=2, batch_size=8).sample()["latent"].shape     # doctest: +SKIP
+        torch.Size([8, 2, 2250])
+    """
+
+    def __init__(self, dataset: Dataset, latents, steps: int, split: str = "train", batch_size: int = 128,
+                 val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP) -> None:
+        super().__init__(dataset, steps, split, batch_size, val_fraction, seed, frameskip)
+        self.latents = torch.as_tensor(latents)
+        if self.latents.shape[0] != len(dataset):
+            raise DatasetError(f"{len(self.latents)} latents for a dataset of {len(dataset)} frames")
+
+    def sample(self) -> TensorDict:
+        b, t = self.batch_size, self.steps
+        rows = self.sampler.sample(None, b * t)[0].reshape(b, t)
+        return TensorDict({"latent": self.latents[rows].float(),
+                           "action": (self._blocks(rows) - self.mean) / self.std,
+                           "state": self.dataset.frames["state"][rows.reshape(-1)].reshape(b, t, -1),
+                           "episode": self.dataset.frames["episode"][rows.reshape(-1)].reshape(b, t)}, [b, t])

@@ -20,15 +20,35 @@ from safetensors.torch import load_file, save_file
 from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
+from torchrl_pcjepa.models.token_wm import TOKEN_KINDS, TokenWorldModel, TokenWorldModelConfig
 
 __all__ = ["CheckpointError", "CARD_FORMAT", "save_world_model", "load_world_model", "copy_world_model",
-           "WorldModel"]
+           "WorldModel", "build_world_model", "config_from_dict"]
 
 CARD_FORMAT = "torchrl-pcjepa-world-model"
 CARD_VERSION = 1
 # 2: the reference predictor block (affine LayerNorms inside attention and MLP, qkv without bias,
 # output dropout, time embedding at std 1) and Point-Delta-JEPA predicting over its whole window.
 ARCHITECTURE = 2
+# Token models (Vox-WM, frozen-wm) count their own architectures.
+TOKEN_ARCHITECTURE = 1
+
+
+def config_from_dict(d: dict):
+    """A card's or trainer state's configuration, as the dataclass of its model kind."""
+    return (TokenWorldModelConfig if d["model"] in TOKEN_KINDS else WorldModelConfig).from_dict(d)
+
+
+def build_world_model(cfg, backbone=None):
+    """An untrained model of ``cfg``'s kind: :class:`PointJEPA` or :class:`TokenWorldModel`
+    (``backbone``: a frozen-wm model's per-point network, by default the one its config names)."""
+    if isinstance(cfg, TokenWorldModelConfig):
+        return TokenWorldModel(cfg, backbone)
+    return PointJEPA(cfg)
+
+
+def _architecture(model: str) -> int:
+    return TOKEN_ARCHITECTURE if model in TOKEN_KINDS else ARCHITECTURE
 
 
 class CheckpointError(ValueError):
@@ -49,17 +69,20 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) -> Path:
-    """Write ``path.safetensors`` then ``path.json`` (the card last: a card always has its weights)."""
+def save_world_model(path, model: PointJEPA | TokenWorldModel, action_mean, action_std, **info) -> Path:
+    """Write ``path.safetensors`` then ``path.json`` (the card last: a card always has its weights).
+    A point model's card holds its workspace affine; a token model's grid and canonical frame are
+    in its configuration."""
     weights, card = _paths(path)
     weights.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     atomic_write(weights, lambda p: save_file(state, str(p)))
     cfg = model.cfg
-    body = {"format": CARD_FORMAT, "version": CARD_VERSION, "architecture": ARCHITECTURE,
+    geometry = ({} if cfg.model in TOKEN_KINDS else
+                {"workspace": {"centre": list(cfg.encoder.centre), "scale": cfg.encoder.scale}})
+    body = {"format": CARD_FORMAT, "version": CARD_VERSION, "architecture": _architecture(cfg.model),
             "model": cfg.model, "scene": cfg.scene, "config": cfg.to_dict(),
-            "frameskip": cfg.predictor.frameskip, "context": cfg.predictor.context,
-            "workspace": {"centre": list(cfg.encoder.centre), "scale": cfg.encoder.scale},
+            "frameskip": cfg.predictor.frameskip, "context": cfg.predictor.context, **geometry,
             "action_mean": list(map(float, action_mean)), "action_std": list(map(float, action_std)),
             "weights": weights.name, "weights_bytes": weights.stat().st_size,
             "weights_sha256": _sha256(weights), **info}
@@ -68,9 +91,10 @@ def save_world_model(path, model: PointJEPA, action_mean, action_std, **info) ->
 
 
 class WorldModel:
-    """A loaded checkpoint: the :class:`PointJEPA` in eval mode and its card."""
+    """A loaded checkpoint: the model (:class:`PointJEPA` or :class:`TokenWorldModel`) in eval mode
+    and its card."""
 
-    def __init__(self, model: PointJEPA, card: dict) -> None:
+    def __init__(self, model: PointJEPA | TokenWorldModel, card: dict) -> None:
         self.model, self.card = model, card
 
     @property
@@ -96,8 +120,10 @@ class WorldModel:
                                   f"{name} env takes {scene.action_dim}")
 
 
-def load_world_model(path, env=None, device="cpu") -> WorldModel:
+def load_world_model(path, env=None, device="cpu", backbone=None) -> WorldModel:
     """Rebuild a world model from its checkpoint alone; refuse foreign, truncated or mismatched files.
+    A frozen-wm model also needs its frozen backbone: ``backbone`` (an ``nn.Module``), or the one
+    its configuration names, imported.
 
     Examples:
         >>> wm = load_world_model("runs/tworoom/model.json")          # doctest: +SKIP
@@ -115,10 +141,11 @@ def load_world_model(path, env=None, device="cpu") -> WorldModel:
                               f"(format {card.get('format') if isinstance(card, dict) else None!r})")
     if card.get("version") != CARD_VERSION:
         raise CheckpointError(f"{card_path} has card version {card.get('version')}, expected {CARD_VERSION}")
-    if card.get("architecture", 1) != ARCHITECTURE:
-        raise CheckpointError(f"{card_path} holds a model of architecture {card.get('architecture', 1)}; "
-                              f"this version builds architecture {ARCHITECTURE} (the reference predictor "
-                              "block), whose weights differ: retrain the model")
+    model_kind = card.get("model")
+    if card.get("architecture", 1) != _architecture(model_kind):
+        raise CheckpointError(f"{card_path} holds a {model_kind} model of architecture {card.get('architecture', 1)}; "
+                              f"this version builds architecture {_architecture(model_kind)}, whose weights "
+                              "differ: retrain the model")
     _check_statistics(card_path, card)
     weights = card_path.with_name(card["weights"])
     if not weights.exists():
@@ -133,7 +160,7 @@ def load_world_model(path, env=None, device="cpu") -> WorldModel:
         state = load_file(str(weights))
     except (SafetensorError, OSError) as err:
         raise CheckpointError(f"{weights} is not a readable safetensors file: {err}") from None
-    model = PointJEPA(WorldModelConfig.from_dict(card["config"]))
+    model = build_world_model(config_from_dict(card["config"]), backbone)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise CheckpointError(f"{weights} does not match its configuration: missing {missing[:5]}, "

@@ -59,6 +59,10 @@ class PointJEPA(nn.Module):
     def context(self) -> int:
         return self.cfg.predictor.context
 
+    @property
+    def latent_dim(self) -> int:
+        return self.cfg.encoder.latent
+
     def encode(self, clouds: torch.Tensor) -> torch.Tensor:
         """Clouds ``(..., N, 3)`` → latents ``(..., D)``."""
         lead = clouds.shape[:-2]

@@ -90,7 +90,7 @@ class LatentEnv(ModelBasedEnvBase):
         self.jepa, self.frameskip = jepa, p.frameskip
         self.register_buffer("action_mean", action_mean.float().to(self.device))
         self.register_buffer("action_std", action_std.float().to(self.device))
-        ctx, d, a = jepa.context, jepa.cfg.encoder.latent, p.action_dim
+        ctx, d, a = jepa.context, jepa.latent_dim, p.action_dim
         lo, hi = block_bounds(self.action_mean, self.action_std, self.frameskip)
         self.action_spec = Bounded(lo, hi, shape=(a,), dtype=torch.float32, device=self.device)
         self.observation_spec = Composite(

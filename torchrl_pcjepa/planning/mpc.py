@@ -79,7 +79,7 @@ class GoalCloudToLatent(Transform):
     def __init__(self, jepa) -> None:
         super().__init__(in_keys=["goal_point_cloud"], out_keys=["goal_latent"])
         self.encoder = jepa.eval().encoder_module("goal_point_cloud", "goal_latent")  # eval: fixed ball draws
-        self.latent_dim = jepa.cfg.encoder.latent
+        self.latent_dim = jepa.latent_dim
 
     def _reset(self, tensordict, tensordict_reset):
         rows = _restarted(tensordict, tensordict_reset.batch_size)
@@ -189,7 +189,7 @@ class LatentHistory(Transform):
     def __init__(self, jepa) -> None:
         super().__init__(in_keys=["point_cloud", "action_block"], out_keys=list(WINDOW_KEYS))
         self.encoder = jepa.eval().encoder_module()  # eval: fixed ball draws
-        self.context, self.latent_dim = jepa.context, jepa.cfg.encoder.latent
+        self.context, self.latent_dim = jepa.context, jepa.latent_dim
         self.action_dim = jepa.cfg.predictor.action_dim
 
     def _reset(self, tensordict, tensordict_reset):
