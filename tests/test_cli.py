@@ -164,3 +164,19 @@ def test_progress_into_a_log_is_not_a_flood_of_updates():
             time.sleep(0.02)
         redraws[name] = stream.getvalue().count("\r")
     assert redraws["log"] <= 2 < 4 <= redraws["terminal"], redraws  # the opening and final lines only
+
+
+def test_the_comparison_plot_title_fits_a_figure_of_two_seeds(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from torchrl_pcjepa.analysis.stats import comparison_figure, load_eval, paired_comparison
+
+    a = load_eval(_eval_output(tmp_path / "a", [40, 40], seeds=(1, 25), episodes=10, scene="tworoom"))
+    b = load_eval(_eval_output(tmp_path / "b", [10, 30], seeds=(1, 25), episodes=10, scene="tworoom"))
+    from torchrl_pcjepa.analysis.stats import paired_rates
+
+    fig = comparison_figure(a, b, paired_comparison(*paired_rates(a, b)))
+    fig.canvas.draw()
+    title, frame = fig.axes[0].title.get_window_extent(), fig.bbox
+    plt.close(fig)
+    assert frame.x0 <= title.x0 and title.x1 <= frame.x1 and title.y1 <= frame.y1

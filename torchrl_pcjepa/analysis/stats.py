@@ -22,7 +22,7 @@ import numpy as np
 from scipy import stats
 
 __all__ = ["PairedComparison", "paired_comparison", "load_eval", "check_same_lists", "paired_rates",
-           "format_comparison", "save_comparison_png"]
+           "format_comparison", "save_comparison_png", "comparison_figure"]
 
 
 @dataclass(frozen=True)
@@ -196,6 +196,15 @@ def format_comparison(a: dict, b: dict, r: PairedComparison) -> str:
 
 def save_comparison_png(a: dict, b: dict, r: PairedComparison, path) -> None:
     """Both evaluations' success per seed side by side, their means, and the paired result."""
+    import matplotlib.pyplot as plt
+
+    fig = comparison_figure(a, b, r)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def comparison_figure(a: dict, b: dict, r: PairedComparison):
+    """The figure :func:`save_comparison_png` writes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -214,9 +223,9 @@ def save_comparison_png(a: dict, b: dict, r: PairedComparison, path) -> None:
     ax.set_xlabel("evaluation seed (the same start-goal pairs for A and B)")
     ax.set_ylabel("success %")
     ax.set_ylim(0, 110)
-    ax.set_title(f"{a['scene']}: A − B = {r.diff:+.1f} points [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}], paired t "
-                 f"{_p_is(r.p_ttest)}, {r.n} seeds × {a['config'].get('episodes')} episodes", fontsize=9)
+    # Two lines: on one, a narrow figure (few seeds) cut the title off at both sides.
+    ax.set_title(f"{a['scene']}, {r.n} seeds × {a['config'].get('episodes')} episodes: A − B = {r.diff:+.1f} points\n"
+                 f"95 % CI [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}], paired t {_p_is(r.p_ttest)}", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
