@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rebuild a shipped model from nothing: collect its dataset, train, and evaluate it beside Random
-# on the paper's protocol. Usage: scripts/reproduce.sh SCENE [WORK_DIR]
+# on the paper's protocol. Usage: [MODEL=vox-wm] scripts/reproduce.sh SCENE [WORK_DIR]
 #
 # The commands and seeds are the ones the checkpoints in checkpoints/ were made with (their cards
 # record the training step and planning signals; docs/results.md the evaluation). EPISODES sets
@@ -8,28 +8,34 @@
 # count each shipped number used). On two CPU cores, with two runs side by side at one thread
 # each, a training step takes about 10 s and a CEM solve about 6-12 s.
 set -euo pipefail
-scene=${1:?usage: scripts/reproduce.sh tworoom|cube [WORK_DIR]}
+scene=${1:?usage: [MODEL=vox-wm] scripts/reproduce.sh tworoom|cube|reacher [WORK_DIR]}
 work=${2:-work}
+model=${MODEL:-point-lewm}
 episodes_per_seed=${EPISODES:-50}
-case "$scene" in
+case "$model:$scene" in
   # Two-Room: FPS starts at random points while training (docs/deviations.md); 16 simulated
   # episodes per epoch choose best.json.
-  tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
-  cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
-  *) echo "no shipped model for scene $scene" >&2; exit 2 ;;
+  point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
+  point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
+  # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
+  # validation pairs (a simulated check per epoch would cost more than the training).
+  vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
+  vox-wm:reacher) episodes=1000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
+  *) echo "no shipped $model model for scene $scene" >&2; exit 2 ;;
 esac
-data="$work/data/$scene" run="$work/runs/$scene-point-lewm"
+if [ "$model" = point-lewm ]; then train="--steps-per-epoch 150 --max-steps 300 $train"; fi
+data="$work/data/$scene" run="$work/runs/$scene-$model"
 pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
 # --resume continues a killed run (and starts one that has no trainer state yet).
 # shellcheck disable=SC2086
-OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model point-lewm --data "$data" --out "$run" \
-    --preset cpu --steps-per-epoch 150 --max-steps 300 $train --resume
+OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run" \
+    --preset cpu $train --resume
 # The checkpoint that planned best in training, under the name the project ships it as.
-ckpt="$work/checkpoints/$scene-point-lewm-cpu"
+ckpt="$work/checkpoints/$scene-$model-cpu"
 python -c "import sys; from torchrl_pcjepa.models import copy_world_model; copy_world_model(*sys.argv[1:])" \
     "$run/best.json" "$ckpt"
 OMP_NUM_THREADS=1 pcjepa eval --ckpt "$ckpt.json" --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
-    --out "$work/eval/$scene-point-lewm"
+    --out "$work/eval/$scene-$model"
 pcjepa eval --policy random --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
     --out "$work/eval/$scene-random"
-pcjepa compare "$work/eval/$scene-point-lewm" "$work/eval/$scene-random"
+pcjepa compare "$work/eval/$scene-$model" "$work/eval/$scene-random"

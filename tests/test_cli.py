@@ -180,3 +180,14 @@ def test_the_comparison_plot_title_fits_a_figure_of_two_seeds(tmp_path):
     title, frame = fig.axes[0].title.get_window_extent(), fig.bbox
     plt.close(fig)
     assert frame.x0 <= title.x0 and title.x1 <= frame.x1 and title.y1 <= frame.y1
+
+
+def test_every_option_of_every_command_says_what_it_does():
+    import argparse
+
+    from torchrl_pcjepa.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    silent = [f"{name} {act.option_strings or act.dest}" for name, p in sub.choices.items() for act in p._actions
+              if not act.help and not isinstance(act, argparse._HelpAction)]
+    assert silent == []

@@ -372,13 +372,13 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--batch-size", dest="batch_size", type=COUNT, default=64, help="clouds per encoder call")
     pr.add_argument("--mlp-epochs", dest="mlp_epochs", type=COUNT, default=200,
                     help="most epochs of each MLP probe (the cosine schedule's length; early stopping)")
-    pr.add_argument("--device", default="cpu")
+    pr.add_argument("--device", default="cpu", help="torch device that encodes the frames")
     pr.set_defaults(func=_cmd_probe)
 
     at = command("attention", help="CLS attention rollout drawn on a scan beside the simulator view")
     at.add_argument("--ckpt", required=True, help="model.json of a trained world model")
     at.add_argument("--env", default=None, help="scene to scan (default: the checkpoint's)")
-    at.add_argument("--out", default="attn.png")
+    at.add_argument("--out", default="attn.png", help="PNG to write")
     at.add_argument("--seed", type=NATURAL, default=0, help="env seed: which start state is scanned")
     at.set_defaults(func=_cmd_attention)
 
