@@ -127,7 +127,7 @@ def test_a_frozen_backbone_model_trains_only_its_predictor(monkeypatch):
 
 @pytest.fixture(scope="module")
 def tworoom_ds(tmp_path_factory):
-    return collect("tworoom", 3, tmp_path_factory.mktemp("d") / "tworoom", workers=1, max_steps=40,
+    return collect("tworoom", 8, tmp_path_factory.mktemp("d") / "tworoom", workers=1, max_steps=40,
                    progress=False)
 
 
@@ -156,3 +156,17 @@ def test_the_training_monitor_reads_a_token_model(tworoom_ds):
     _, val = split_episodes(len(tworoom_ds.meta.episodes))
     row = PlanningMonitor(tworoom_ds, val, pairs=2, sim_episodes=0, iterations=1)(wm, torch.zeros(2), torch.ones(2))
     assert all(torch.isfinite(torch.tensor(row[k])) for k in ("open_loop_error", "data_cost", "plan_cost"))
+
+
+def test_a_target_head_serves_a_token_model(tworoom_ds, tmp_path):
+    from torchrl_pcjepa.data.dataset import ranges_to_cloud
+    from torchrl_pcjepa.models.target import TargetConfig, load_target_head
+    from torchrl_pcjepa.train_goal import train_goal
+
+    clouds = ranges_to_cloud(tworoom_ds.frames["ranges"][:64], tworoom_ds.directions())
+    wm = TokenWorldModel(fit_canonical_frame(token_preset("cpu", "tworoom"), clouds)).eval()
+    card = save_world_model(tmp_path / "vox", wm, tworoom_ds.meta.action_mean, tworoom_ds.meta.action_std)
+    cfg = TargetConfig(head="mlp", epochs=2, batch_size=16, width=16, hidden=32, blocks=1)
+    train_goal(card, tworoom_ds.folder, tmp_path / "head", cfg, val_pairs=16, progress=False)
+    head = load_target_head(tmp_path / "head" / "head.json", load_world_model(card))
+    assert head.latent_dim == wm.latent_dim

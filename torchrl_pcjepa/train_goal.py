@@ -32,6 +32,7 @@ from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.data.latents import encode_rows
 from torchrl_pcjepa.data.windows import split_episodes
 from torchrl_pcjepa.models.checkpoint import load_world_model
+from torchrl_pcjepa.models.config import SCENE_GEOMETRY
 from torchrl_pcjepa.models.target import TargetConfig, TargetHead, ema_copy, save_target_head
 from torchrl_pcjepa.progress import progress_bar
 
@@ -131,8 +132,10 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
     if is_val.all() or not is_val.any():
         raise ValueError(f"{len(chosen)} episodes give no training/validation split: use more episodes")
 
-    head = TargetHead(cfg, wm.scene, latents.shape[1], card["workspace"]["centre"], card["workspace"]["scale"],
-                      ds.meta.target_dim)
+    # A point model's own affine; a token model has none, and the scene's (the same numbers) serves.
+    geo = SCENE_GEOMETRY[wm.scene]
+    ws = card.get("workspace", {"centre": geo.centre, "scale": geo.scale})
+    head = TargetHead(cfg, wm.scene, latents.shape[1], ws["centre"], ws["scale"], ds.meta.target_dim)
     head.world_model_sha256 = card["weights_sha256"]
     train_frames = torch.cat([torch.arange(s, s + n) for s, n in cache_bounds[~is_val].tolist()])
     head.set_statistics(latents[train_frames], targets[train_frames])
