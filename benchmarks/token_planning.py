@@ -2,13 +2,13 @@
 
 One environment, a history of one latent (an episode's first solve), the protocol's CEM (300
 samples, horizon 5) on each model's LatentEnv. Point-LeWM is the shipped CPU Two-Room model (a
-random CPU-size one where the card no longer loads); Vox-WM at the CPU preset (75 tokens, depth 2)
-and at the paper preset (270 tokens, depth 6, context 3), both with random weights, which time
-the same as trained ones. A paper-preset solve takes minutes on a CPU, so every model is timed
-per CEM iteration (median over ``--repeats`` solves of ``--iterations`` iterations) and the
-protocol's 30-iteration solve is that times 30.
+random CPU-size one where the card no longer loads) and Vox-WM at the CPU preset (75 tokens, depth
+2) with random weights, which time the same as trained ones; with ``--paper`` also Vox-WM at the
+paper preset (270 tokens, depth 6), whose single CEM iteration takes several minutes on a CPU core.
+Every model is timed per CEM iteration (median over ``--repeats`` solves of ``--iterations``
+iterations); the protocol's 30-iteration solve is that times 30.
 
-    python benchmarks/token_planning.py [--repeats 3] [--iterations 2]
+    python benchmarks/token_planning.py [--repeats 3] [--iterations 2] [--paper]
 """
 
 from __future__ import annotations
@@ -49,13 +49,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--paper", action="store_true", help="also the paper-preset Vox-WM (minutes per iteration)")
     args = ap.parse_args()
     cfg = CEMConfig(iterations=args.iterations, precision="fp32")
     print(f"threads: {torch.get_num_threads()}")
     print("| model | latent values | s/CEM iteration | s/solve (30 iterations) | × Point-LeWM |")
     print("|---|---|---|---|---|")
     base = None
-    for name, env in (_point_lewm(), _vox("cpu"), _vox("paper")):
+    for name, env in (_point_lewm(), _vox("cpu"), *([_vox("paper")] if args.paper else [])):
         d = env.observation_spec["goal_latent"].shape[-1]
         g = torch.Generator().manual_seed(0)
         td = env.initial_state(torch.randn(d, generator=g), torch.randn(d, generator=g))
