@@ -170,3 +170,14 @@ def test_a_target_head_serves_a_token_model(tworoom_ds, tmp_path):
     train_goal(card, tworoom_ds.folder, tmp_path / "head", cfg, val_pairs=16, progress=False)
     head = load_target_head(tmp_path / "head" / "head.json", load_world_model(card))
     assert head.latent_dim == wm.latent_dim
+
+
+def test_the_train_command_builds_a_vox_wm_and_refuses_point_model_options(tworoom_ds, tmp_path):
+    from torchrl_pcjepa.cli import main
+
+    args = ["train", "--model", "vox-wm", "--data", str(tworoom_ds.folder), "--out", str(tmp_path / "run"),
+            "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "4", "--monitor-pairs", "0"]
+    with pytest.raises(SystemExit, match="--fps-start"):
+        main(args + ["--fps-start", "random"])
+    assert main(args) in (0, None)
+    assert load_world_model(tmp_path / "run" / "model.json").card["model"] == "vox-wm"
