@@ -231,7 +231,7 @@ class LatentMPC(TensorDictModuleBase):
         >>> jepa = PointJEPA(preset("cpu", "tworoom")).eval()
         >>> latent = LatentEnv(jepa, torch.zeros(2), torch.ones(2))
         >>> policy = LatentMPC(make_planner("ours", latent, CEMConfig(samples=8, iterations=1, top_k=2)))
-        >>> rollout = mpc_env(make_env("tworoom"), policy).rollout(3, policy)
+        >>> rollout = mpc_env(make_env("tworoom", seed=0), policy).rollout(3, policy)
         >>> rollout["action"].shape, len(policy.solve_times)
         (torch.Size([3, 5, 2]), 1)
     """
