@@ -19,19 +19,22 @@ import numpy as np
 
 from torchrl_pcjepa.analysis.stats import check_same_lists, load_eval, paired_comparison, paired_rates
 
-# Paper Table 2 (success %, 10 seeds × 50 episodes).
-PAPER_LEWM = {"tworoom": 87.0, "reacher": 80.4, "pusht": 83.6, "cube": 66.0}
+# Paper Table 2 (success %, 10 seeds × 50 episodes), per model.
+PAPER = {"point-lewm": {"tworoom": 87.0, "reacher": 80.4, "pusht": 83.6, "cube": 66.0},
+         "point-delta-jepa": {"tworoom": 100.0, "reacher": 77.6, "pusht": 70.8, "cube": 83.4},
+         "vox-wm": {"tworoom": 81.4, "reacher": 54.4, "pusht": 35.2, "cube": 63.4}}
 PAPER_RANDOM = {"tworoom": 25.2, "reacher": 10.8, "pusht": 2.4, "cube": 46.0}
 TITLES = {"tworoom": "Two-Room", "reacher": "Reacher3D", "pusht": "Push-T", "cube": "Cube"}
+KINDS = {"point-lewm": "Point-LeWM", "point-delta-jepa": "Point-Delta-JEPA", "vox-wm": "Vox-WM"}
 
 
-def shipped_name(evaluation: dict, folder: Path = Path("checkpoints")) -> str:
-    """The shipped card whose weights the evaluation ran (by SHA-256), else the evaluated file's name."""
+def shipped_card(evaluation: dict, folder: Path = Path("checkpoints")) -> Path:
+    """The shipped card whose weights the evaluation ran (by SHA-256), else the evaluated card."""
     sha = (evaluation.get("identity") or {}).get("weights_sha256")
     for card in sorted(folder.glob("*.json")):
         if sha is not None and json.loads(card.read_text()).get("weights_sha256") == sha:
-            return card.name
-    return Path(evaluation.get("checkpoint") or "?").name
+            return card
+    return Path(evaluation.get("checkpoint") or "?")
 
 
 def rows(pairs) -> list[dict]:
@@ -42,7 +45,8 @@ def rows(pairs) -> list[dict]:
         if model["scene"] != scene:
             raise ValueError(f"{model_dir} evaluates scene {model['scene']!r}, not {scene!r}")
         r = paired_comparison(*paired_rates(model, random))
-        out.append({"scene": scene, "model": shipped_name(model), "ours": r.mean_a,
+        card = shipped_card(model)
+        out.append({"scene": scene, "model": card.name, "kind": json.loads(card.read_text())["model"], "ours": r.mean_a,
                     "ours_sd": model["sd"], "random": r.mean_b, "random_sd": random["sd"], "diff": r.diff,
                     "ci95": r.ci95, "p": r.p_ttest, "seeds": r.n, "episodes": model["config"]["episodes"],
                     "solve": model.get("solve_seconds_mean")})
@@ -51,14 +55,14 @@ def rows(pairs) -> list[dict]:
 
 def table(results: list[dict]) -> str:
     lines = ["| scene | model | ours % | Random % (ours) | Δ vs Random [95 % CI] | paired p | "
-             "paper Point-LeWM % | paper Random % | seeds × episodes | mean CEM solve (s) |",
+             "paper, same model % | paper Random % | seeds × episodes | mean CEM solve (s) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         p = "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
         solve = "" if r["solve"] is None else f"{r['solve']:.2f}"
         lines.append(f"| {TITLES[r['scene']]} | `{r['model']}` | {r['ours']:.1f} ± {r['ours_sd']:.1f} | "
                      f"{r['random']:.1f} ± {r['random_sd']:.1f} | {r['diff']:+.1f} [{r['ci95'][0]:+.1f}, "
-                     f"{r['ci95'][1]:+.1f}] | {p} | {PAPER_LEWM[r['scene']]:.1f} | {PAPER_RANDOM[r['scene']]:.1f} | "
+                     f"{r['ci95'][1]:+.1f}] | {p} | {PAPER[r['kind']][r['scene']]:.1f} | {PAPER_RANDOM[r['scene']]:.1f} | "
                      f"{r['seeds']} × {r['episodes']} | {solve} |")
     return "\n".join(lines)
 
@@ -71,14 +75,14 @@ def plot(results: list[dict], path: Path) -> None:
 
     x = np.arange(len(results))
     fig, ax = plt.subplots(figsize=(1.9 * len(results) + 2.5, 3.8))
-    bars = [("Random (ours)", "random", "random_sd", "0.65"), ("CPU Point-LeWM (ours)", "ours", "ours_sd", "tab:blue")]
+    bars = [("Random (ours)", "random", "random_sd", "0.65"), ("model, CPU preset (ours)", "ours", "ours_sd", "tab:blue")]
     for i, (label, key, sd, colour) in enumerate(bars):
         ax.bar(x + (i - 0.5) * 0.36, [r[key] for r in results], 0.36, yerr=[r[sd] for r in results], capsize=3,
                color=colour, label=label)
     for j, r in enumerate(results):
-        ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER_LEWM[r["scene"]]], marker="D", s=45,
+        ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER[r["kind"]][r["scene"]]], marker="D", s=45,
                    color="tab:red", edgecolors="k", zorder=3, label="paper, Table 2 (same bar)" if j == 0 else None)
-    ax.set_xticks(x, [TITLES[r["scene"]] for r in results])
+    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}" for r in results])
     ax.set_ylim(0, 100)
     ax.set_ylabel("success % (mean ± sd over seeds)")
     n = {(r["seeds"], r["episodes"]) for r in results}
