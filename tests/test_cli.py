@@ -166,7 +166,7 @@ def test_progress_into_a_log_is_not_a_flood_of_updates():
     assert redraws["log"] <= 2 < 4 <= redraws["terminal"], redraws  # the opening and final lines only
 
 
-def test_the_comparison_plot_title_fits_a_figure_of_two_seeds(tmp_path):
+def test_the_comparison_plot_title_fits_and_the_legend_hides_no_bar(tmp_path):
     import matplotlib.pyplot as plt
 
     from torchrl_pcjepa.analysis.stats import comparison_figure, load_eval, paired_comparison
@@ -177,9 +177,12 @@ def test_the_comparison_plot_title_fits_a_figure_of_two_seeds(tmp_path):
 
     fig = comparison_figure(a, b, paired_comparison(*paired_rates(a, b)))
     fig.canvas.draw()
-    title, frame = fig.axes[0].title.get_window_extent(), fig.bbox
+    ax = fig.axes[0]
+    title, frame, legend = ax.title.get_window_extent(), fig.bbox, ax.get_legend().get_window_extent()
+    plot_area = ax.get_window_extent()
     plt.close(fig)
     assert frame.x0 <= title.x0 and title.x1 <= frame.x1 and title.y1 <= frame.y1
+    assert legend.y1 <= plot_area.y0 and frame.y0 <= legend.y0  # under the bars, inside the figure
 
 
 def test_every_option_of_every_command_says_what_it_does():

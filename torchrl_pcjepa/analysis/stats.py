@@ -213,7 +213,7 @@ def comparison_figure(a: dict, b: dict, r: PairedComparison):
     seeds = list(a["seeds"])
     per_b = dict(zip(b["seeds"], b["per_seed"]))
     x = np.arange(len(seeds))
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(seeds) + 2.5), 3.6))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(seeds) + 2.5), 4.2))
     for i, (label, rates, mean, colour) in enumerate((
             (f"A: {_label(a)}", a["per_seed"], r.mean_a, "tab:blue"),
             (f"B: {_label(b)}", [per_b[s] for s in seeds], r.mean_b, "0.6"))):
@@ -222,10 +222,11 @@ def comparison_figure(a: dict, b: dict, r: PairedComparison):
     ax.set_xticks(x, [str(s) for s in seeds])
     ax.set_xlabel("evaluation seed (the same start-goal pairs for A and B)")
     ax.set_ylabel("success %")
-    ax.set_ylim(0, 110)
+    ax.set_ylim(0, 105)
     # Two lines: on one, a narrow figure (few seeds) cut the title off at both sides.
     ax.set_title(f"{a['scene']}, {r.n} seeds × {a['config'].get('episodes')} episodes: A − B = {r.diff:+.1f} points\n"
                  f"95 % CI [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}], paired t {_p_is(r.p_ttest)}", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
+    # Below the axes: inside, it hid the bars of seeds at 100 %.
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=1, frameon=False)
     fig.tight_layout()
     return fig
