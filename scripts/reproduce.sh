@@ -8,7 +8,7 @@
 # count each shipped number used). On two CPU cores, with two runs side by side at one thread
 # each, a training step takes about 10 s and a CEM solve about 6-12 s.
 set -euo pipefail
-scene=${1:?usage: [MODEL=vox-wm] scripts/reproduce.sh tworoom|cube|reacher [WORK_DIR]}
+scene=${1:?usage: [MODEL=vox-wm] scripts/reproduce.sh tworoom|cube [WORK_DIR]}
 work=${2:-work}
 model=${MODEL:-point-lewm}
 episodes_per_seed=${EPISODES:-50}
@@ -20,7 +20,6 @@ case "$model:$scene" in
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
   vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
-  vox-wm:reacher) episodes=1000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
   *) echo "no shipped $model model for scene $scene" >&2; exit 2 ;;
 esac
 if [ "$model" = point-lewm ]; then train="--steps-per-epoch 150 --max-steps 300 $train"; fi

@@ -41,13 +41,14 @@ __all__ = ["TOKEN_KINDS", "CPU_GRID_DIMS", "TokenConfig", "TokenPredictorConfig"
            "TokenWorldModel", "token_preset", "fit_canonical_frame", "block_causal_mask", "load_backbone"]
 
 TOKEN_KINDS = ("vox-wm", "frozen-wm")
-# The CPU preset's grids: about half the paper's cells along x and y, every height layer kept.
-# Attention over a frame's tokens dominates a CEM solve's cost and grows with their square. The
-# layers matter more than x–y resolution: above the floor layer a cell holds the moving entity's
-# returns alone, whose mean offsets place it within the cell. On 60 Two-Room pairs 1–25 steps
-# apart the grid cost's rank correlation with the agent's true displacement was 0.773 for the
-# paper's 10×9×3 and for 5×5×3, 0.769 for 10×9×1 and 0.531 for 7×6×3.
-CPU_GRID_DIMS = {"cube": (4, 4, 4), "reacher": (4, 4, 4), "pusht": (6, 6, 2), "tworoom": (5, 5, 3)}
+# The CPU preset's grids, chosen on data (scripts/grid_check.py): on 60 pairs of a dataset's frames 1–25 steps apart, the
+# rank correlation between the grid cost and the distance of the scene's goal targets. Attention
+# over a frame's tokens dominates a CEM solve's cost and grows with their square, so each scene
+# takes the best grid of at most about 75 cells. Two-Room: 5×5×3 0.773 (the paper's 10×9×3 0.773,
+# 10×9×1 0.769, 7×6×3 0.531): above the floor layer a cell holds the agent's returns alone, whose
+# mean offsets place it within the cell. Reacher: 8×8×1 0.835 (8×8×4 0.803, 6×6×2 0.803, 4×4×4
+# 0.58). Cube: 6×6×2 0.415 (8×8×4 0.389, 4×4×4 0.29). Push-T: 6×6×2, not yet checked on data.
+CPU_GRID_DIMS = {"cube": (6, 6, 2), "reacher": (8, 8, 1), "pusht": (6, 6, 2), "tworoom": (5, 5, 3)}
 
 
 @dataclass
