@@ -34,7 +34,7 @@ ckpt="$work/checkpoints/$scene-$model-cpu"
 python -c "import sys; from torchrl_pcjepa.models import copy_world_model; copy_world_model(*sys.argv[1:])" \
     "$run/best.json" "$ckpt"
 OMP_NUM_THREADS=1 pcjepa eval --ckpt "$ckpt.json" --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
-    --out "$work/eval/$scene-$model"
+    --out "$work/eval/$scene-$model-10x$episodes_per_seed"
 pcjepa eval --policy random --data "$data" --seeds 10 --episodes "$episodes_per_seed" --workers 2 \
-    --out "$work/eval/$scene-random"
-pcjepa compare "$work/eval/$scene-$model" "$work/eval/$scene-random"
+    --out "$work/eval/$scene-random-10x$episodes_per_seed"
+pcjepa compare "$work/eval/$scene-$model-10x$episodes_per_seed" "$work/eval/$scene-random-10x$episodes_per_seed"
