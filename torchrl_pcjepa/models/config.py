@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 __all__ = ["SceneGeometry", "SCENE_GEOMETRY", "EncoderConfig", "PredictorConfig", "ObjectiveConfig",
-           "TrainConfig", "WorldModelConfig", "preset", "MODEL_KINDS", "PRESETS"]
+           "TrainConfig", "WorldModelConfig", "preset", "build_section", "MODEL_KINDS", "PRESETS"]
 
 MODEL_KINDS = ("point-lewm", "point-delta-jepa")
 PRESETS = ("paper", "cpu")
@@ -134,17 +134,24 @@ class WorldModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "WorldModelConfig":
-        def build(kind, values):
-            names = {f.name: f for f in dataclasses.fields(kind)}
-            unknown = set(values) - set(names)
-            if unknown:
-                raise ValueError(f"unknown {kind.__name__} fields {sorted(unknown)}")
-            return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-
         return cls(model=d["model"], scene=d["scene"], preset=d["preset"],
-                   encoder=build(EncoderConfig, d["encoder"]),
-                   predictor=build(PredictorConfig, d["predictor"]),
-                   objective=build(ObjectiveConfig, d["objective"]), train=build(TrainConfig, d["train"]))
+                   encoder=build_section(EncoderConfig, d["encoder"]),
+                   predictor=build_section(PredictorConfig, d["predictor"]),
+                   objective=build_section(ObjectiveConfig, d["objective"]),
+                   train=build_section(TrainConfig, d["train"]))
+
+
+def build_section(kind, values: dict):
+    """The dataclass ``kind`` from a card's section ``values`` (JSON lists back to tuples); a field
+    this version does not know is refused, one it has added takes its default."""
+    unknown = set(values) - {f.name for f in dataclasses.fields(kind)}
+    if unknown:
+        raise ValueError(f"unknown {kind.__name__} fields {sorted(unknown)}")
+    return kind(**{k: _tuples(v) for k, v in values.items()})
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
 def _check(model: str, preset_name: str, scene: str) -> None:

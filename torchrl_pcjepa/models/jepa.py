@@ -26,7 +26,7 @@ from torchrl_pcjepa.models.encoder import PointEncoder
 from torchrl_pcjepa.models.objectives import ActionDecoder, sigreg
 from torchrl_pcjepa.models.predictor import ActionEmbedder, Predictor, Projector
 
-__all__ = ["PointJEPA", "Encode", "PredictNext", "history_groups"]
+__all__ = ["PointJEPA", "Encode", "PredictNext", "history_groups", "slide_rollout"]
 
 
 class PointJEPA(nn.Module):
@@ -97,14 +97,7 @@ class PointJEPA(nn.Module):
         between its frames, ``plan (B, H, A)`` the blocks to come. The window slides over the last
         ``context`` frames, as at training time.
         """
-        z, a, out = latents, actions, []
-        for h in range(plan.shape[1]):
-            a = torch.cat([a, plan[:, h:h + 1]], 1)[:, -self.context:]
-            z = z[:, -self.context:]
-            nxt = self.predict_last(z, a)[:, None]
-            out.append(nxt)
-            z = torch.cat([z, nxt], 1)
-        return torch.cat(out, 1)
+        return slide_rollout(self.predict_last, self.context, latents, actions, plan)
 
     def rollout_candidates(self, latents: torch.Tensor, actions: torch.Tensor,
                            plans: torch.Tensor) -> torch.Tensor:
@@ -192,6 +185,20 @@ class PointJEPA(nn.Module):
         """
         return TensorDictModule(PredictNext(self), in_keys=["latent_history", "action_history", "history_len"],
                                 out_keys=["next_latent"])
+
+
+def slide_rollout(predict_last, context: int, latents: torch.Tensor, actions: torch.Tensor,
+                  plan: torch.Tensor) -> torch.Tensor:
+    """Autoregressive rollout ``(B, H, D)`` of any model's ``predict_last`` over a window that slides
+    over the last ``context`` frames (the arguments as :meth:`PointJEPA.rollout` takes them)."""
+    z, a, out = latents, actions, []
+    for h in range(plan.shape[1]):
+        a = torch.cat([a, plan[:, h:h + 1]], 1)[:, -context:]
+        z = z[:, -context:]
+        nxt = predict_last(z, a)[:, None]
+        out.append(nxt)
+        z = torch.cat([z, nxt], 1)
+    return torch.cat(out, 1)
 
 
 def history_groups(history_len: torch.Tensor, context: int):

@@ -32,8 +32,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_pcjepa.models.config import PRESETS, SCENE_GEOMETRY, TrainConfig
-from torchrl_pcjepa.models.jepa import Encode, PredictNext, history_groups
+from torchrl_pcjepa.models.config import PRESETS, SCENE_GEOMETRY, TrainConfig, build_section
+from torchrl_pcjepa.models.jepa import Encode, PredictNext, history_groups, slide_rollout
 from torchrl_pcjepa.models.voxel import (GRID_DIMS, VOX_FEATURES, FrozenBackboneTokens, GroundPlane, VoxelGrid,
                                          fit_grid, fit_ground_plane, vox_tokens)
 
@@ -119,19 +119,10 @@ class TokenWorldModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TokenWorldModelConfig":
-        def build(kind, values):
-            names = {f.name for f in dataclasses.fields(kind)}
-            unknown = set(values) - names
-            if unknown:
-                raise ValueError(f"unknown {kind.__name__} fields {sorted(unknown)}")
-            return kind(**{k: _tuples(v) for k, v in values.items()})
-
-        return cls(model=d["model"], scene=d["scene"], preset=d["preset"], tokens=build(TokenConfig, d["tokens"]),
-                   predictor=build(TokenPredictorConfig, d["predictor"]), train=build(TrainConfig, d["train"]))
-
-
-def _tuples(v):
-    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+        return cls(model=d["model"], scene=d["scene"], preset=d["preset"],
+                   tokens=build_section(TokenConfig, d["tokens"]),
+                   predictor=build_section(TokenPredictorConfig, d["predictor"]),
+                   train=build_section(TrainConfig, d["train"]))
 
 
 def token_preset(name: str, scene: str, model: str = "vox-wm", action_size: int = 2,
@@ -324,14 +315,7 @@ class TokenWorldModel(nn.Module):
     def rollout(self, latents: torch.Tensor, actions: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
         """Autoregressive grids after each planned block ``(B, H, C·F)``; as
         :meth:`~torchrl_pcjepa.models.PointJEPA.rollout` (history, executed blocks, planned blocks)."""
-        z, a, out = latents, actions, []
-        for h in range(plan.shape[1]):
-            a = torch.cat([a, plan[:, h:h + 1]], 1)[:, -self.context:]
-            z = z[:, -self.context:]
-            nxt = self.predict_last(z, a)[:, None]
-            out.append(nxt)
-            z = torch.cat([z, nxt], 1)
-        return torch.cat(out, 1)
+        return slide_rollout(self.predict_last, self.context, latents, actions, plan)
 
     def plan_cost(self, latent_history: torch.Tensor, action_history: torch.Tensor,
                   history_len: torch.Tensor, plans: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
