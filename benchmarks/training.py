@@ -1,14 +1,16 @@
 """Windows per second of a CPU-preset training step: the earlier step against today's, in one run.
 
-    python benchmarks/training.py [--scene tworoom] [--batch 32] [--repeats 5]
+    python benchmarks/training.py [--scene tworoom] [--batch 32] [--clip 8] [--repeats 5]
 
 The earlier step is the tokenizer as first written (``amax`` pooling, the second MLP applied to
-``[f, max f]`` at every point); today's pools with ``max(...).values`` and applies the pooled half
-of that linear map once per group (the same function). Both run in fp32, the CPU preset's
-precision; a third row runs today's step under bfloat16 autocast, which is faster on CPUs with
-AMX-BF16 but cannot resolve Two-Room's agent (see ``cpu_preset``). The steps are timed alternately
-on the same batch, so a machine shared with other jobs slows them alike; the table also splits
-today's step into its parts.
+``[f, max f]`` at every point) on independent windows; today's pools with ``max(...).values`` and
+applies the pooled half of that linear map once per group (the same function). Today's step runs
+on independent windows and on the same number of windows cut from clips (``--windows-per-clip``:
+``batch / clip`` clips of ``window + clip − 1`` model steps, each frame encoded once). All run in
+fp32, the CPU preset's precision; a last row runs today's step under bfloat16 autocast, which is
+faster on CPUs with AMX-BF16 but cannot resolve Two-Room's agent (see ``cpu_preset``). The steps
+are timed alternately, so a machine shared with other jobs slows them alike; the table also splits
+today's step on independent windows into its parts.
 """
 
 from __future__ import annotations
@@ -56,13 +58,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="tworoom")
     ap.add_argument("--batch", type=int, default=32, help="windows per step (the CPU preset's batch)")
+    ap.add_argument("--clip", type=int, default=8, help="windows per clip of the clip rows")
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
+    if args.batch % args.clip:
+        ap.error(f"--batch {args.batch} must be a multiple of --clip {args.clip}")
     cfg = preset("cpu", args.scene)
     batch = _windows(args.scene, args.batch, cfg.train.window)
+    clips = _windows(args.scene, args.batch // args.clip, cfg.train.window + args.clip - 1, seed=1)
     load = os.getloadavg()[0]
 
-    def step_fn(earlier: bool, precision: str = "fp32"):
+    def step_fn(earlier: bool, precision: str = "fp32", batch=batch):
         torch.manual_seed(0)
         model = PointJEPA(cfg).train()
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
@@ -80,12 +86,13 @@ def main() -> None:
                 opt.step()
             finally:
                 encoder_module.Tokenizer.forward = saved
-            return float(losses["loss"])
+            return losses["loss"].item()
 
         return step
 
+    clip_row = f"today, {args.batch // args.clip} clips of {args.clip} windows (fp32)"
     steps = {"earlier (fp32)": step_fn(True), "today (fp32)": step_fn(False),
-             "today, bf16 autocast": step_fn(False, "bf16")}
+             clip_row: step_fn(False, batch=clips), "today, bf16 autocast": step_fn(False, "bf16")}
     for fn in steps.values():
         fn()  # numba and allocator warm-up
     times: dict = {k: [] for k in steps}
@@ -124,10 +131,11 @@ def main() -> None:
     windows = args.batch
     print(f"scene {args.scene}, CPU preset, {windows} windows × {cfg.train.window} frames per step, "
           f"{torch.get_num_threads()} threads, load average {load:.2f} at start\n")
-    print("| step | s/step (median) | windows/s | ratio |")
-    print("|---|---|---|---|")
+    print("| step | clouds encoded | s/step (median) | windows/s | ratio |")
+    print("|---|---|---|---|---|")
     for k in steps:
-        print(f"| {k} | {med[k]:.3f} | {windows / med[k]:.1f} | {med['earlier (fp32)'] / med[k]:.2f}x |")
+        n = clips["point_cloud"].shape[:2].numel() if k == clip_row else batch["point_cloud"].shape[:2].numel()
+        print(f"| {k} | {n} | {med[k]:.3f} | {windows / med[k]:.1f} | {med['earlier (fp32)'] / med[k]:.2f}x |")
     print("\n| part of today's fp32 step | s (median) |")
     print("|---|---|")
     for name, fn in parts.items():

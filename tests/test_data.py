@@ -64,6 +64,18 @@ def test_windows_stay_in_one_episode_at_frameskip_5(tworoom_ds):
     assert (tworoom_ds.frames["step"][rows[0]].diff() == 5).all()
 
 
+def test_clips_hold_consecutive_windows_of_one_episode(tworoom_ds):
+    w = TrainingWindows(tworoom_ds, steps=4, split="train", batch_size=8, val_fraction=0.2, seed=1,
+                        windows_per_clip=4)
+    batch = w.sample()
+    # 8 windows as 2 clips of 7 model steps, each one episode's frames 5 raw steps apart
+    assert batch["point_cloud"].shape == (2, 7, 10000, 3) and batch["action"].shape == (2, 7, 10)
+    assert (batch["episode"] == batch["episode"][:, :1]).all()
+    assert (batch["state"].diff(dim=1).abs().sum(-1) > 0).any()
+    with pytest.raises(ValueError, match="multiple of windows_per_clip"):
+        TrainingWindows(tworoom_ds, steps=4, batch_size=6, windows_per_clip=4)
+
+
 def test_split_is_episode_disjoint_and_seeded():
     a, b = split_episodes(50, 0.1, seed=0)
     assert len(b) == 5 and set(a.tolist()).isdisjoint(b.tolist()) and len(a) + len(b) == 50

@@ -206,6 +206,24 @@ def test_predictor_block_follows_the_reference():
     assert float(jepa.predictor.time.std()) == pytest.approx(1.0, rel=0.05)
 
 
+@pytest.mark.parametrize("model,steps", [("point-lewm", 4), ("point-delta-jepa", 6)])
+def test_a_clip_trains_as_the_windows_it_holds(model, steps):
+    jepa = PointJEPA(tiny("reacher", model)).eval()
+    clips = _reacher_windows(steps + 3, torch.Generator().manual_seed(1), b=2)
+    # the same 8 windows laid out one by one: clip c, offset k → frames k … k + steps − 1
+    windows = TensorDict({key: torch.stack([clips[key][c, k:k + steps] for c in range(2) for k in range(4)])
+                          for key in ("point_cloud", "action")}, [8, steps])
+    with torch.no_grad():
+        torch.manual_seed(0)
+        shared = jepa.loss(clips)
+        torch.manual_seed(0)
+        alone = jepa.loss(windows)
+    for key in ("pred", "sigreg" if model == "point-lewm" else "action", "loss"):
+        torch.testing.assert_close(shared[key], alone[key], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="training window has"):
+        jepa.loss(clips[:, :steps - 1])
+
+
 def test_delta_jepa_predicts_over_its_whole_window():
     cfg = tiny("reacher", "point-delta-jepa")
     assert (cfg.train.window, cfg.predictor.context) == (6, 5)

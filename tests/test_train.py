@@ -174,3 +174,15 @@ def test_a_run_killed_before_its_first_trainer_state_restarts(reacher_ds, tmp_pa
     b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "cut" / "log.jsonl").read_text().count("\n") == 2  # the restart's rows only
+
+
+def test_a_run_on_clips_trains_and_its_card_records_them(reacher_ds, tmp_path):
+    cfg = _cfg()
+    cfg.train.windows_per_clip = 2  # 4 windows a step from 2 clips of 5 model steps
+    row = train(cfg, reacher_ds.folder, tmp_path / "run", progress=False, monitor_pairs=0)
+    assert row["step"] == 6 and np.isfinite(row["train_loss"]) and np.isfinite(row["val_pred"])
+    card = load_world_model(tmp_path / "run" / "model.json").card
+    assert card["config"]["train"]["windows_per_clip"] == 2
+    cfg.train.windows_per_clip = 3
+    with pytest.raises(ValueError, match="multiple of windows_per_clip"):
+        train(cfg, reacher_ds.folder, tmp_path / "odd", progress=False, monitor_pairs=0)

@@ -170,6 +170,9 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         cfg = fit_canonical_frame(cfg, _spread_clouds(ds))
     torch.manual_seed(t.seed + rank)
     model = build_world_model(cfg).to(device)
+    if token and t.windows_per_clip != 1:
+        raise ValueError("windows_per_clip saves encoder passes of Point-LeWM and Point-Delta-JEPA; "
+                         "a token model reads cached grids and trains on independent windows")
     if token:
         grids = encode_rows(model, ds, np.arange(len(ds)), token_cache or out / "tokens",
                             {"model": cfg.model, "tokens": asdict(cfg.tokens), "dataset": str(ds.folder)},
@@ -177,9 +180,11 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         windows = LatentWindows(ds, grids, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
         val = LatentWindows(ds, grids, t.window, "val", t.batch_size, t.val_fraction, t.seed)
     else:
-        windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
+        windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank,
+                                  windows_per_clip=t.windows_per_clip)
         val = TrainingWindows(ds, t.window, "val", t.batch_size, t.val_fraction, t.seed)
-    steps_per_epoch = t.steps_per_epoch or max(1, len(windows.sampler) // (t.batch_size * world))
+    # an epoch draws each valid window (or clip) start about once
+    steps_per_epoch = t.steps_per_epoch or max(1, len(windows.sampler) // (windows.clips * world))
     total = t.epochs * steps_per_epoch
     schedule = (t.schedule_epochs or t.epochs) * steps_per_epoch
     if schedule < total:

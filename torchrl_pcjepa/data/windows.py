@@ -98,25 +98,37 @@ class WindowSampler(Sampler):
 class TrainingWindows:
     """Batches of windows ``{point_cloud (B, T, N, 3), action (B, T, 5·A), state, episode}``.
 
+    With ``windows_per_clip = k > 1`` a batch of ``B`` windows comes as ``B / k`` clips of
+    ``T + k − 1`` consecutive model steps, which :meth:`PointJEPA.loss` cuts into their ``k``
+    overlapping windows after encoding each frame once; a clip needs ``5·(k − 1)`` more frames than
+    a window, so episodes shorter than that are not drawn (``sampler.skipped`` counts them).
+
     Examples:
         >>> ds = open_dataset("data/tworoom")                                   # doctest: +SKIP
         >>> train = TrainingWindows(ds, steps=4, split="train", batch_size=8)   # doctest: +SKIP
         >>> train.sample()["action"].shape                                      # doctest: +SKIP
         torch.Size([8, 4, 10])
+        >>> TrainingWindows(ds, 4, batch_size=8, windows_per_clip=4).sample()["action"].shape  # doctest: +SKIP
+        torch.Size([2, 7, 10])
     """
 
     def __init__(self, dataset: Dataset, steps: int, split: str = "train", batch_size: int = 128,
-                 val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP) -> None:
+                 val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP,
+                 windows_per_clip: int = 1) -> None:
         if split not in ("train", "val"):
             raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+        if windows_per_clip < 1 or batch_size % windows_per_clip:
+            raise ValueError(f"batch_size {batch_size} must be a positive multiple of windows_per_clip "
+                             f"{windows_per_clip}")
         train, val = split_episodes(len(dataset.meta.episodes), val_fraction, seed)
         ids = train if split == "train" else val
         if ids.numel() == 0:
             raise DatasetError(f"{dataset.folder}: the {split} split holds no episode")
         self.dataset, self.steps, self.batch_size, self.frameskip = dataset, steps, batch_size, frameskip
-        self.sampler = WindowSampler(dataset.episode_bounds, ids, steps, frameskip,
+        self.clips, self.clip_steps = batch_size // windows_per_clip, steps + windows_per_clip - 1
+        self.sampler = WindowSampler(dataset.episode_bounds, ids, self.clip_steps, frameskip,
                                      torch.Generator().manual_seed(seed + (split == "val")))
-        self.buffer = dataset.replay_buffer(sampler=self.sampler, batch_size=batch_size * steps)
+        self.buffer = dataset.replay_buffer(sampler=self.sampler, batch_size=self.clips * self.clip_steps)
         # a block is 5 raw actions side by side, so its statistics are the raw ones tiled
         self.mean = torch.tensor(dataset.meta.action_mean, dtype=torch.float32).repeat(frameskip)
         self.std = torch.tensor(dataset.meta.action_std, dtype=torch.float32).repeat(frameskip)
@@ -124,7 +136,7 @@ class TrainingWindows:
 
     def sample(self) -> TensorDict:
         frames, info = self.buffer.sample(return_info=True)  # (B·T) rows from the memory map
-        b, t = self.batch_size, self.steps
+        b, t = self.clips, self.clip_steps
         actions = self._blocks(torch.as_tensor(info["index"]).reshape(b, t))
         return TensorDict({
             "point_cloud": ranges_to_cloud(frames["ranges"], self.directions).reshape(b, t, -1, 3),

@@ -108,6 +108,10 @@ class TrainConfig:
     grad_clip: float = 1.0
     precision: str = "bf16"  # autocast dtype of the forward pass ("bf16" or "fp32")
     window: int = 4
+    # Windows cut from each sampled clip of ``window + windows_per_clip - 1`` consecutive model
+    # steps: with 8, a batch of 32 windows encodes 44 clouds instead of 128 (the encoder is 95 % of
+    # a CPU step), and every window's loss is the one it has alone. 1: independent windows (SPEC §5).
+    windows_per_clip: int = 1
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
     seed: int = 0

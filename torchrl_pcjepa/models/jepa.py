@@ -26,7 +26,7 @@ from torchrl_pcjepa.models.encoder import PointEncoder
 from torchrl_pcjepa.models.objectives import ActionDecoder, sigreg
 from torchrl_pcjepa.models.predictor import ActionEmbedder, Predictor, Projector
 
-__all__ = ["PointJEPA", "Encode", "PredictNext", "history_groups", "slide_rollout"]
+__all__ = ["PointJEPA", "Encode", "PredictNext", "clip_windows", "history_groups", "slide_rollout"]
 
 
 class PointJEPA(nn.Module):
@@ -146,9 +146,17 @@ class PointJEPA(nn.Module):
         return self.loss(batch)
 
     def loss(self, batch: TensorDict) -> dict[str, torch.Tensor]:
-        """Losses on a batch of windows ``point_cloud (B, T, N, 3)``, ``action (B, T, A)``."""
-        z = self.encode(batch["point_cloud"])
-        a = batch["action"]
+        """Losses on a batch of windows ``point_cloud (B, T, N, 3)``, ``action (B, T, A)``.
+
+        A batch of clips longer than the training window ``T`` (``TrainConfig.windows_per_clip``)
+        is encoded frame by frame once and cut into every window it holds, ``(B·(L − T + 1), T)``:
+        each window's loss is the one it would have alone, and a clip's frames are encoded once.
+        """
+        steps, frames = self.cfg.train.window, batch["action"].shape[1]
+        if frames < steps:
+            raise ValueError(f"a training window has {steps} frames, the batch holds {frames}")
+        z = clip_windows(self.encode(batch["point_cloud"]), steps)
+        a = clip_windows(batch["action"], steps)
         ctx = self.context
         pred = F.mse_loss(self.predict(z[:, :ctx], a[:, :ctx]), z[:, 1:ctx + 1])
         out = {"pred": pred}
@@ -199,6 +207,20 @@ def slide_rollout(predict_last, context: int, latents: torch.Tensor, actions: to
         out.append(nxt)
         z = torch.cat([z, nxt], 1)
     return torch.cat(out, 1)
+
+
+def clip_windows(x: torch.Tensor, steps: int) -> torch.Tensor:
+    """Every window of ``steps`` consecutive frames of clips ``(B, L, ...)``: ``(B·(L − steps + 1), steps, ...)``.
+
+    Examples:
+        >>> clip_windows(torch.arange(5.0).reshape(1, 5, 1), 4).squeeze(-1)
+        tensor([[0., 1., 2., 3.],
+                [1., 2., 3., 4.]])
+    """
+    if x.shape[1] == steps:
+        return x
+    w = x.unfold(1, steps, 1)  # (B, L − steps + 1, ..., steps)
+    return w.movedim(-1, 2).reshape(-1, steps, *x.shape[2:])
 
 
 def history_groups(history_len: torch.Tensor, context: int):
