@@ -8,7 +8,7 @@
 # count each shipped number used). On two CPU cores, with two runs side by side at one thread
 # each, a training step takes about 10 s and a CEM solve about 6-12 s.
 set -euo pipefail
-scene=${1:?usage: [MODEL=vox-wm] scripts/reproduce.sh tworoom|cube [WORK_DIR]}
+scene=${1:?usage: [MODEL=vox-wm] scripts/reproduce.sh tworoom|reacher|cube [WORK_DIR]}
 work=${2:-work}
 model=${MODEL:-point-lewm}
 episodes_per_seed=${EPISODES:-50}
@@ -17,12 +17,19 @@ case "$model:$scene" in
   # episodes per epoch choose best.json.
   point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
+  # Reacher: 900 steps on clips of 8 windows (a third of a step's encoder work), the schedule
+  # still high at the end; 8 simulated episodes per epoch choose best.json.
+  point-lewm:reacher) episodes=1000 train="--steps-per-epoch 300 --epochs 3 --schedule-epochs 8 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
   vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
+  vox-wm:reacher) episodes=1000 train="--epochs 4 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
+  vox-wm:cube) episodes=400 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
   *) echo "no shipped $model model for scene $scene" >&2; exit 2 ;;
 esac
-if [ "$model" = point-lewm ]; then train="--steps-per-epoch 150 --max-steps 300 $train"; fi
+if [ "$model:$scene" = point-lewm:tworoom ] || [ "$model:$scene" = point-lewm:cube ]; then
+  train="--steps-per-epoch 150 --max-steps 300 $train"
+fi
 data="$work/data/$scene" run="$work/runs/$scene-$model"
 pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
 # --resume continues a killed run (and starts one that has no trainer state yet).

@@ -6,7 +6,9 @@
 Each ``--pair SCENE MODEL RANDOM`` names a model's evaluation and Random's on the same start-goal
 lists (checked as ``pcjepa compare`` checks them). A model is named by the card in ``checkpoints/``
 whose weights it evaluated (matched by SHA-256), wherever the evaluated file lay. Writes ``results_table.md`` (our success beside
-the paper's Table 2, with the paired comparison against Random) and ``results.png``.
+the paper's Table 2, with the paired comparison against Random), ``results.png`` and the rows as
+``results_rows.json``; ``--keep docs/results_rows.json`` carries the rows of an earlier run whose
+evaluation folders are not at hand, except those a ``--pair`` measures again (same scene and card).
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ def table(results: list[dict]) -> str:
              "paper, same model % | paper Random % | seeds × episodes | mean CEM solve (s) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        p = "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
+        # a kept row may carry only the bound an earlier table printed
+        p = r["p"] if isinstance(r["p"], str) else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
         solve = "" if r["solve"] is None else f"{r['solve']:.2f}"
         lines.append(f"| {TITLES[r['scene']]} | `{r['model']}` | {r['ours']:.1f} ± {r['ours_sd']:.1f} | "
                      f"{r['random']:.1f} ± {r['random_sd']:.1f} | {r['diff']:+.1f} [{r['ci95'][0]:+.1f}, "
@@ -98,12 +101,20 @@ def plot(results: list[dict], path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pair", nargs=3, action="append", required=True, metavar=("SCENE", "MODEL_EVAL", "RANDOM_EVAL"))
+    ap.add_argument("--pair", nargs=3, action="append", default=[], metavar=("SCENE", "MODEL_EVAL", "RANDOM_EVAL"))
+    ap.add_argument("--keep", help="results_rows.json of an earlier run, for the rows no --pair measures")
     ap.add_argument("--out", default="docs")
     args = ap.parse_args()
     results = rows(args.pair)
+    if args.keep:
+        measured = {(r["scene"], r["model"]) for r in results}
+        results = [r for r in json.loads(Path(args.keep).read_text())
+                   if (r["scene"], r["model"]) not in measured] + results
+    if not results:
+        ap.error("nothing to tabulate: give --pair or --keep")
     out = Path(args.out)
     (out / "results_table.md").write_text(table(results) + "\n")
+    (out / "results_rows.json").write_text(json.dumps(results, indent=1) + "\n")
     plot(results, out / "results.png")
     print(table(results))
     print(f"wrote {out / 'results_table.md'} and {out / 'results.png'}")
