@@ -3,7 +3,8 @@
 # on the paper's protocol. Usage: [MODEL=vox-wm] scripts/reproduce.sh SCENE [WORK_DIR]
 #
 # The commands and seeds are the ones the checkpoints in checkpoints/ were made with (their cards
-# record the training step and planning signals; docs/results.md the evaluation). EPISODES sets
+# record the training step and planning signals; docs/results.md the evaluation), and those of the
+# models docs/results.md measures without shipping them (Reacher, Cube Vox-WM). EPISODES sets
 # the episodes per seed of the evaluation (the paper's 50 by default; docs/results.md says which
 # count each shipped number used). On two CPU cores, with two runs side by side at one thread
 # each, a training step takes about 10 s and a CEM solve about 6-12 s.
@@ -17,9 +18,9 @@ case "$model:$scene" in
   # episodes per epoch choose best.json.
   point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
-  # Reacher: 900 steps on clips of 8 windows (a third of a step's encoder work), the schedule
-  # still high at the end; 8 simulated episodes per epoch choose best.json.
-  point-lewm:reacher) episodes=1000 train="--steps-per-epoch 300 --epochs 3 --schedule-epochs 8 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
+  # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
+  # still at a quarter of its peak at the end; 8 simulated episodes per epoch choose best.json.
+  point-lewm:reacher) episodes=1000 train="--steps-per-epoch 500 --epochs 8 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
   vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;

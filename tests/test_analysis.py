@@ -1,6 +1,11 @@
 """Analysis tools: paired statistics, latent probes, CLS attention rollout, and the encoder they read."""
 
+import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -331,3 +336,20 @@ def test_degrade_sweeps_the_conditions_on_the_same_lists(reacher_data, reacher_c
                                            .read_text())["per_seed"]  # the same seeds reproduce exactly
     with pytest.raises(ValueError, match="first condition must be the clean run"):
         degrade(reacher_ckpt, reacher_data, tmp_path / "x", cfg, conditions=conditions[1:])
+
+
+def test_the_results_table_keeps_rows_whose_evaluations_are_gone(tmp_path):
+    script = Path(__file__).resolve().parents[1] / "scripts" / "results.py"
+    kept = [{"scene": "tworoom", "model": "tworoom-vox-wm-cpu.json", "kind": "vox-wm", "ours": 82.0,
+             "ours_sd": 22.0, "random": 26.0, "random_sd": 25.0, "diff": 56.0, "ci95": [34.9, 77.1],
+             "p": "< 0.001", "seeds": 10, "episodes": 5, "solve": 26.82}]
+    (tmp_path / "rows.json").write_text(json.dumps(kept))
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    subprocess.run([sys.executable, str(script), "--keep", str(tmp_path / "rows.json"), "--out", str(tmp_path)],
+                   check=True, env=env, capture_output=True)
+    table = (tmp_path / "results_table.md").read_text().splitlines()
+    assert table[2].startswith("| Two-Room | `tworoom-vox-wm-cpu.json` | 82.0 ± 22.0 |") and "< 0.001" in table[2]
+    assert json.loads((tmp_path / "results_rows.json").read_text()) == kept
+    assert (tmp_path / "results.png").stat().st_size > 0
+    empty = subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], env=env, capture_output=True, text=True)
+    assert empty.returncode == 2 and "nothing to tabulate" in empty.stderr
