@@ -9,6 +9,10 @@ never stepped) so that a range sensor has something to see. Actions are clipped 
 
 from __future__ import annotations
 
+import atexit
+import gc
+import weakref
+
 import mujoco
 import numpy as np
 import pymunk
@@ -127,6 +131,18 @@ def _in_tee(xx, yy, pose) -> np.ndarray:
     return mask
 
 
+# Scenes whose pymunk space is still alive. pymunk frees a space in a finaliser that needs its module
+# globals, which interpreter teardown clears first: a scene alive at exit printed a traceback.
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _free_spaces() -> None:
+    for scene in list(_LIVE):
+        scene._space = scene._agent = scene._block = None
+    gc.collect()
+
+
 class PushT(Scene):
     """Push-T with the benchmark's pymunk dynamics.
 
@@ -175,6 +191,7 @@ class PushT(Scene):
         self._agent: pymunk.Body | None = None
         self._block: pymunk.Body | None = None
         self._exact: np.ndarray | None = None  # the state last written, until the next step
+        _LIVE.add(self)
         self.set_state(np.array([*SETUP_AGENT, *SETUP_BLOCK, 0.0, 0.0, 0.0]))
 
     # -- geometry --------------------------------------------------------------------------------

@@ -306,3 +306,16 @@ def test_benchmark_episodes_pressing_the_t_into_walls_replay(scene, benchmark, a
         px = np.abs(replay[:, :4] - states[ep][:, :4]).max()
         rad = np.abs(wrap_angle(replay[:, 4] - states[ep][:, 4])).max()
         assert px <= 1e-6 and rad <= 1e-9, (ep, px, rad)
+
+
+def test_exit_with_a_live_scene_prints_nothing():
+    # pymunk's space finaliser ran after interpreter teardown had cleared its module and printed
+    # a traceback at the end of every Push-T command
+    import subprocess
+    import sys
+
+    code = "from envs.pusht import PushT\ns = PushT()\ns.step([0.3, -0.2])\n"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, run.stderr
+    assert "Traceback" not in run.stderr and "Exception ignored" not in run.stderr, run.stderr
