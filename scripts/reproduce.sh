@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # Rebuild a shipped model from nothing: collect its dataset, train, and evaluate it beside Random
-# on the paper's protocol. Usage: [MODEL=vox-wm] scripts/reproduce.sh SCENE [WORK_DIR]
+# on the paper's protocol. Usage: [MODEL=vox-wm|point-delta-jepa] scripts/reproduce.sh SCENE [WORK_DIR]
 #
 # The commands and seeds are the ones the checkpoints in checkpoints/ were made with (their cards
 # record the training step and planning signals; docs/results.md the evaluation), and those of the
-# models docs/results.md measures without shipping them (Reacher, Cube Vox-WM). EPISODES sets
+# models docs/results.md measures without shipping them (Reacher, Push-T, Point-Delta-JEPA, Cube
+# Vox-WM). EPISODES sets
 # the episodes per seed of the evaluation (the paper's 50 by default; docs/results.md says which
 # count each shipped number used). On two CPU cores, with two runs side by side at one thread
 # each, a training step takes about 10 s and a CEM solve about 6-12 s.
 set -euo pipefail
-scene=${1:?usage: [MODEL=vox-wm] scripts/reproduce.sh tworoom|reacher|cube [WORK_DIR]}
+scene=${1:?usage: [MODEL=vox-wm|point-delta-jepa] scripts/reproduce.sh tworoom|reacher|pusht|cube [WORK_DIR]}
 work=${2:-work}
 model=${MODEL:-point-lewm}
 episodes_per_seed=${EPISODES:-50}
@@ -21,6 +22,12 @@ case "$model:$scene" in
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
   # still at a quarter of its peak at the end; 8 simulated episodes per epoch choose best.json.
   point-lewm:reacher) episodes=1000 train="--steps-per-epoch 500 --epochs 8 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
+  # Point-LeWM on Push-T: clips of 8 windows, 3,000 steps of a 6,000-step schedule.
+  point-lewm:pusht) episodes=1000 train="--steps-per-epoch 500 --epochs 6 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
+  # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper; best.json by 16
+  # (Two-Room) or 8 (Reacher) simulated episodes per epoch.
+  point-delta-jepa:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 1000 --windows-per-clip 4 --monitor-episodes 16 --seed 0" ;;
+  point-delta-jepa:reacher) episodes=1000 train="--steps-per-epoch 400 --epochs 4 --schedule-epochs 8 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
   vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
