@@ -30,13 +30,18 @@ TITLES = {"tworoom": "Two-Room", "reacher": "Reacher3D", "pusht": "Push-T", "cub
 KINDS = {"point-lewm": "Point-LeWM", "point-delta-jepa": "Point-Delta-JEPA", "vox-wm": "Vox-WM"}
 
 
-def shipped_card(evaluation: dict, folder: Path = Path("checkpoints")) -> Path:
-    """The shipped card whose weights the evaluation ran (by SHA-256), else the evaluated card."""
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def shipped_card(evaluation: dict, folder: Path = CHECKPOINTS) -> tuple[Path, bool]:
+    """The card whose weights the evaluation ran (by SHA-256) and whether it ships: a card in
+    ``folder``, else one kept in ``folder/measured``, else the evaluated card."""
     sha = (evaluation.get("identity") or {}).get("weights_sha256")
-    for card in sorted(folder.glob("*.json")):
-        if sha is not None and json.loads(card.read_text()).get("weights_sha256") == sha:
-            return card
-    return Path(evaluation.get("checkpoint") or "?")
+    for shipped, cards in ((True, folder.glob("*.json")), (False, (folder / "measured").glob("*.json"))):
+        for card in sorted(cards):
+            if sha is not None and json.loads(card.read_text()).get("weights_sha256") == sha:
+                return card, shipped
+    return Path(evaluation.get("checkpoint") or "?"), False
 
 
 def rows(pairs) -> list[dict]:
@@ -47,8 +52,9 @@ def rows(pairs) -> list[dict]:
         if model["scene"] != scene:
             raise ValueError(f"{model_dir} evaluates scene {model['scene']!r}, not {scene!r}")
         r = paired_comparison(*paired_rates(model, random))
-        card = shipped_card(model)
-        out.append({"scene": scene, "model": card.name, "kind": json.loads(card.read_text())["model"], "ours": r.mean_a,
+        card, shipped = shipped_card(model)
+        name = card.name if shipped or card.parent.name != "measured" else f"measured/{card.name}"
+        out.append({"scene": scene, "model": name, "shipped": shipped, "kind": json.loads(card.read_text())["model"], "ours": r.mean_a,
                     "ours_sd": model["sd"], "random": r.mean_b, "random_sd": random["sd"], "diff": r.diff,
                     "ci95": r.ci95, "p": r.p_ttest, "seeds": r.n, "episodes": model["config"]["episodes"],
                     "solve": model.get("solve_seconds_mean")})
@@ -78,10 +84,15 @@ def plot(results: list[dict], path: Path) -> None:
 
     x = np.arange(len(results))
     fig, ax = plt.subplots(figsize=(1.9 * len(results) + 2.5, 3.8))
-    bars = [("Random (ours)", "random", "random_sd", "0.65"), ("model, CPU preset (ours)", "ours", "ours_sd", "tab:blue")]
-    for i, (label, key, sd, colour) in enumerate(bars):
-        ax.bar(x + (i - 0.5) * 0.36, [r[key] for r in results], 0.36, yerr=[r[sd] for r in results], capsize=3,
-               color=colour, label=label)
+    ax.bar(x - 0.18, [r["random"] for r in results], 0.36, yerr=[r["random_sd"] for r in results], capsize=3,
+           color="0.65", label="Random (ours)")
+    # rows kept from before the field existed were all shipped models
+    shipped = np.array([r.get("shipped", True) for r in results])
+    for mask, label, colour in ((shipped, "model, CPU preset, shipped", "tab:blue"),
+                                (~shipped, "model, CPU preset, measured (not shipped)", "lightsteelblue")):
+        if mask.any():
+            ax.bar(x[mask] + 0.18, [r["ours"] for r, m in zip(results, mask) if m], 0.36,
+                   yerr=[r["ours_sd"] for r, m in zip(results, mask) if m], capsize=3, color=colour, label=label)
     for j, r in enumerate(results):
         ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER[r["kind"]][r["scene"]]], marker="D", s=45,
                    color="tab:red", edgecolors="k", zorder=3, label="paper, Table 2 (same bar)" if j == 0 else None)
@@ -113,6 +124,7 @@ def main() -> None:
     if not results:
         ap.error("nothing to tabulate: give --pair or --keep")
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "results_table.md").write_text(table(results) + "\n")
     (out / "results_rows.json").write_text(json.dumps(results, indent=1) + "\n")
     plot(results, out / "results.png")

@@ -345,11 +345,12 @@ def test_the_results_table_keeps_rows_whose_evaluations_are_gone(tmp_path):
              "p": "< 0.001", "seeds": 10, "episodes": 5, "solve": 26.82}]
     (tmp_path / "rows.json").write_text(json.dumps(kept))
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    subprocess.run([sys.executable, str(script), "--keep", str(tmp_path / "rows.json"), "--out", str(tmp_path)],
+    out = tmp_path / "new" / "folder"  # --out need not exist yet
+    subprocess.run([sys.executable, str(script), "--keep", str(tmp_path / "rows.json"), "--out", str(out)],
                    check=True, env=env, capture_output=True)
-    table = (tmp_path / "results_table.md").read_text().splitlines()
+    table = (out / "results_table.md").read_text().splitlines()
     assert table[2].startswith("| Two-Room | `tworoom-vox-wm-cpu.json` | 82.0 ± 22.0 |") and "< 0.001" in table[2]
-    assert json.loads((tmp_path / "results_rows.json").read_text()) == kept
-    assert (tmp_path / "results.png").stat().st_size > 0
+    assert json.loads((out / "results_rows.json").read_text()) == kept
+    assert (out / "results.png").stat().st_size > 0
     empty = subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], env=env, capture_output=True, text=True)
     assert empty.returncode == 2 and "nothing to tabulate" in empty.stderr
