@@ -5,9 +5,8 @@
 # The commands and seeds are the ones the checkpoints in checkpoints/ were made with (their cards
 # record the training step and planning signals; docs/results.md the evaluation), and those of the
 # models docs/results.md measures without shipping them (Reacher, Push-T, Point-Delta-JEPA, Cube
-# Vox-WM). EPISODES sets
-# the episodes per seed of the evaluation (the paper's 50 by default; docs/results.md says which
-# count each shipped number used). On two CPU cores, with two runs side by side at one thread
+# Vox-WM). EPISODES sets the episodes per seed of the evaluation (the paper's 50 by default;
+# docs/results.md says which count each shipped number used). On two CPU cores, with two runs side by side at one thread
 # each, a training step takes about 10 s and a CEM solve about 6-12 s.
 set -euo pipefail
 scene=${1:?usage: [MODEL=vox-wm|point-delta-jepa] scripts/reproduce.sh tworoom|reacher|pusht|cube [WORK_DIR]}

@@ -33,7 +33,7 @@ KINDS = {"point-lewm": "Point-LeWM", "point-delta-jepa": "Point-Delta-JEPA", "vo
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
-def shipped_card(evaluation: dict, folder: Path = CHECKPOINTS) -> tuple[Path, bool]:
+def evaluated_card(evaluation: dict, folder: Path = CHECKPOINTS) -> tuple[Path, bool]:
     """The card whose weights the evaluation ran (by SHA-256) and whether it ships: a card in
     ``folder``, else one kept in ``folder/measured``, else the evaluated card."""
     sha = (evaluation.get("identity") or {}).get("weights_sha256")
@@ -52,8 +52,8 @@ def rows(pairs) -> list[dict]:
         if model["scene"] != scene:
             raise ValueError(f"{model_dir} evaluates scene {model['scene']!r}, not {scene!r}")
         r = paired_comparison(*paired_rates(model, random))
-        card, shipped = shipped_card(model)
-        name = card.name if shipped or card.parent.name != "measured" else f"measured/{card.name}"
+        card, shipped = evaluated_card(model)
+        name = f"measured/{card.name}" if card.parent == CHECKPOINTS / "measured" else card.name
         out.append({"scene": scene, "model": name, "shipped": shipped, "kind": json.loads(card.read_text())["model"], "ours": r.mean_a,
                     "ours_sd": model["sd"], "random": r.mean_b, "random_sd": random["sd"], "diff": r.diff,
                     "ci95": r.ci95, "p": r.p_ttest, "seeds": r.n, "episodes": model["config"]["episodes"],

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import mujoco
@@ -311,9 +313,6 @@ def test_benchmark_episodes_pressing_the_t_into_walls_replay(scene, benchmark, a
 def test_exit_with_a_live_scene_prints_nothing():
     # pymunk's space finaliser ran after interpreter teardown had cleared its module and printed
     # a traceback at the end of every Push-T command
-    import subprocess
-    import sys
-
     code = "from envs.pusht import PushT\ns = PushT()\ns.step([0.3, -0.2])\n"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).resolve().parents[1])
