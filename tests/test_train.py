@@ -11,6 +11,8 @@ import numpy as np
 
 from conftest import tiny_config
 from torchrl_pcjepa.data.collect import collect
+from torchrl_pcjepa.data.dataset import ranges_to_cloud
+from torchrl_pcjepa.data.windows import WindowSampler, aligned_rows
 from torchrl_pcjepa.models import load_world_model
 from torchrl_pcjepa.train import train, warmup_cosine
 
@@ -186,3 +188,42 @@ def test_a_run_on_clips_trains_and_its_card_records_them(reacher_ds, tmp_path):
     cfg.train.windows_per_clip = 3
     with pytest.raises(ValueError, match="multiple of windows_per_clip"):
         train(cfg, reacher_ds.folder, tmp_path / "odd", progress=False, monitor_pairs=0)
+
+
+def test_a_frozen_encoder_stage_trains_only_the_predictor_on_aligned_latents(reacher_ds, tmp_path):
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "a", **kw)
+    first = load_world_model(tmp_path / "a" / "model.json").model
+    cfg = _cfg()
+    cfg.train.frozen_encoder = True
+    with pytest.raises(ValueError, match="--init-from"):
+        train(cfg, reacher_ds.folder, tmp_path / "none", **kw)
+    row = train(cfg, reacher_ds.folder, tmp_path / "b", init_from=tmp_path / "a" / "model.json", **kw)
+    assert row["step"] == 6 and np.isfinite(row["val_pred"]) and "val_sigreg" not in row
+    second = load_world_model(tmp_path / "b" / "model.json")
+    assert second.card["config"]["train"]["frozen_encoder"] is True
+    before, after = first.state_dict(), second.model.state_dict()
+    frozen = [k for k in before if k.startswith(("encoder.", "projector."))]
+    # the encoder and its projector's normalisation are the loaded ones, bit for bit
+    assert frozen and all(torch.equal(before[k], after[k]) for k in frozen)
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("predictor."))
+    # the latents trained on are those planning computes: the cache holds the eval-mode encoding
+    clouds = ranges_to_cloud(reacher_ds.frames["ranges"][:1], reacher_ds.directions())
+    cached = np.load(sorted((tmp_path / "b" / "latents").glob("*.npy"))[0])[0]
+    with torch.no_grad():
+        assert np.allclose(cached, second.model.encode(clouds)[0].numpy(), atol=1e-5)
+    cfg.train.windows_per_clip = 2
+    with pytest.raises(ValueError, match="windows_per_clip 1"):
+        train(cfg, reacher_ds.folder, tmp_path / "clips", init_from=tmp_path / "a" / "model.json", **kw)
+
+
+def test_aligned_windows_start_on_multiples_of_the_frameskip(reacher_ds):
+    sampler = WindowSampler(reacher_ds.episode_bounds, torch.arange(4), steps=4, aligned=True,
+                            generator=torch.Generator().manual_seed(0))
+    rows = sampler.sample(None, 4 * 400)[0]
+    steps = reacher_ds.frames["step"][rows]
+    assert (steps % 5 == 0).all()
+    assert set(rows.tolist()) <= set(aligned_rows(reacher_ds).tolist())
+    # every aligned start that fits is drawn, and only those
+    full = WindowSampler(reacher_ds.episode_bounds, torch.arange(4), steps=4)
+    assert len(sampler) == sum((n + 4) // 5 for n in full.num_starts.tolist())

@@ -78,7 +78,8 @@ def _cmd_train(args) -> None:
 
     meta = open_dataset(args.data).meta
     if args.model in TOKEN_KINDS:
-        for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip")):
+        for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
+                           ("--frozen-encoder", "frozen_encoder")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -88,7 +89,7 @@ def _cmd_train(args) -> None:
     else:
         cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
-                 "fps_start", "windows_per_clip"):
+                 "fps_start", "windows_per_clip", "frozen_encoder"):
         if getattr(args, name) is not None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
@@ -310,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--windows-per-clip", dest="windows_per_clip", type=COUNT,
                    help="point models: cut this many overlapping windows from each sampled clip, so a "
                    "batch encodes fewer clouds (None: the preset's, 1: independent windows)")
+    t.add_argument("--frozen-encoder", dest="frozen_encoder", action="store_const", const=True, default=None,
+                   help="point models: train only the predictor, on latents of the --init-from model's frozen "
+                   "encoder, cached once under OUT/latents (a step costs milliseconds, not seconds)")
     t.add_argument("--max-steps", type=COUNT, default=None,
                    help="stop after this many steps in all, keeping the learning-rate schedule of --epochs")
     t.set_defaults(func=_cmd_train)

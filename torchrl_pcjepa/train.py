@@ -1,9 +1,12 @@
 """Offline training of the world models on a dataset folder (SPEC §5, §6).
 
-Point-LeWM and Point-Delta-JEPA train end to end on windows of clouds. The token models (Vox-WM,
-frozen-wm) fit their canonical frame on the dataset's scans, compute every frame's frozen grid once
-into a resumable cache (``out/tokens`` unless ``token_cache`` names a shared one), and train only
-the predictor on windows of those grids.
+Point-LeWM and Point-Delta-JEPA train end to end on windows of clouds; with
+``TrainConfig.frozen_encoder`` a second stage trains only their predictor, on the cached latents of
+an ``init_from`` model's frozen encoder (windows aligned to the frameskip, so a fifth of the frames
+is encoded, once, into ``out/latents``). The token models (Vox-WM, frozen-wm) fit their canonical
+frame on the dataset's scans, compute every frame's frozen grid once into a resumable cache
+(``out/tokens`` unless ``token_cache`` names a shared one), and train only the predictor on windows
+of those grids.
 
 AdamW with 1 % linear warmup then cosine decay over ``schedule_epochs`` (the run may stop earlier,
 at ``epochs``), gradient clipping, bf16 autocast (``TrainConfig.precision``), tqdm progress. Every
@@ -21,6 +24,7 @@ processes under ``torchrun`` train data-parallel (DDP, NCCL on GPUs, gloo on CPU
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import os
@@ -38,7 +42,7 @@ import torch.distributed as dist
 from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.data.dataset import ranges_to_cloud, open_dataset
 from torchrl_pcjepa.data.latents import encode_rows
-from torchrl_pcjepa.data.windows import LatentWindows, TrainingWindows, split_episodes
+from torchrl_pcjepa.data.windows import LatentWindows, TrainingWindows, aligned_rows, split_episodes
 from torchrl_pcjepa.models.checkpoint import build_world_model, config_from_dict, load_world_model, save_world_model
 from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
@@ -85,15 +89,15 @@ def calibrated(model, windows: TrainingWindows, batches: int = 8):
     planner sees are normalised with statistics of the weights being saved. The sampler and RNG
     states are restored afterwards, so training continues unchanged.
     """
-    m = copy.deepcopy(model)
-    if not any(isinstance(bn, torch.nn.modules.batchnorm._BatchNorm) for bn in m.modules()):
+    m = copy.deepcopy(model).train()
+    # Only the norms that train: a frozen encoder's projector keeps the statistics it was saved with.
+    norms = [bn for bn in m.modules() if isinstance(bn, torch.nn.modules.batchnorm._BatchNorm) and bn.training]
+    if not norms:
         return m.eval()  # a token model: nothing to calibrate
-    for bn in m.modules():
-        if isinstance(bn, torch.nn.modules.batchnorm._BatchNorm):
-            bn.reset_running_stats()
-            bn.momentum = None  # a plain average over the calibration batches
+    for bn in norms:
+        bn.reset_running_stats()
+        bn.momentum = None  # a plain average over the calibration batches
     state, rng = windows.sampler.generator.get_state(), torch.get_rng_state()
-    m.train()
     with torch.no_grad():
         for _ in range(batches):
             m.loss(windows.sample().to(next(m.parameters()).device))
@@ -173,12 +177,35 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     if token and t.windows_per_clip != 1:
         raise ValueError("windows_per_clip saves encoder passes of Point-LeWM and Point-Delta-JEPA; "
                          "a token model reads cached grids and trains on independent windows")
+    frozen = not token and t.frozen_encoder
+    if frozen and t.windows_per_clip != 1:
+        raise ValueError("windows_per_clip saves encoder passes; a frozen encoder's latents are cached, "
+                         "so its windows are drawn independently (windows_per_clip 1)")
+    saved = _state(out / "trainer.pt") if resume else None
+    if frozen and init_from is None and saved is None:
+        raise ValueError("frozen_encoder trains a predictor on the encoder of an --init-from model; "
+                         "name the model whose encoder to freeze")
+    # With --resume the run's own state wins; --init-from applies when there is none yet, so one
+    # command both starts a continuation and resumes it after a kill.
+    if init_from is not None and saved is None:
+        init = load_world_model(init_from)
+        if _model_parts(init.card["config"]) != _model_parts(cfg.to_dict()):
+            raise ValueError(f"--init-from {init_from}: that model's configuration differs from this run's "
+                             "(only the training settings may change)")
+        model.load_state_dict(init.model.state_dict())
+    if saved is not None and frozen:
+        model.load_state_dict(saved["model"])  # the frozen encoder whose latents the run trains on
     if token:
         grids = encode_rows(model, ds, np.arange(len(ds)), token_cache or out / "tokens",
                             {"model": cfg.model, "tokens": asdict(cfg.tokens), "dataset": str(ds.folder)},
                             progress=progress and rank == 0)
         windows = LatentWindows(ds, grids, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank)
         val = LatentWindows(ds, grids, t.window, "val", t.batch_size, t.val_fraction, t.seed)
+    elif frozen:
+        latents = _frozen_latents(model, ds, out / "latents", progress and rank == 0)
+        windows = LatentWindows(ds, latents, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank,
+                                aligned=True)
+        val = LatentWindows(ds, latents, t.window, "val", t.batch_size, t.val_fraction, t.seed, aligned=True)
     else:
         windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank,
                                   windows_per_clip=t.windows_per_clip)
@@ -189,16 +216,8 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     schedule = (t.schedule_epochs or t.epochs) * steps_per_epoch
     if schedule < total:
         raise ValueError(f"schedule_epochs {t.schedule_epochs} is shorter than the {t.epochs} epochs run")
-    saved = _state(out / "trainer.pt") if resume else None
-    # With --resume the run's own state wins; --init-from applies when there is none yet, so one
-    # command both starts a continuation and resumes it after a kill.
-    if init_from is not None and saved is None:
-        init = load_world_model(init_from)
-        if _model_parts(init.card["config"]) != _model_parts(cfg.to_dict()):
-            raise ValueError(f"--init-from {init_from}: that model's configuration differs from this run's "
-                             "(only the training settings may change)")
-        model.load_state_dict(init.model.state_dict())
-    opt = torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=t.lr,
+                            weight_decay=t.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(schedule, t.warmup))
     step, best = 0, None
     if resume and saved is None and rank == 0:
@@ -281,6 +300,22 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     if world > 1:
         dist.barrier()
     return row
+
+
+def _frozen_latents(model: PointJEPA, ds, cache: Path, progress: bool) -> torch.Tensor:
+    """Latents ``(len(ds), D)`` of the frozen encoder, encoded in eval mode (as planning encodes)
+    for the :func:`aligned_rows` and cached resumably under ``cache``; the other rows are NaN."""
+    parts = [model.encoder.state_dict(), model.projector.state_dict()]
+    digest = hashlib.sha256(b"".join(v.detach().cpu().numpy().tobytes() for part in parts
+                                     for v in part.values())).hexdigest()
+    rows = aligned_rows(ds, model.cfg.predictor.frameskip)
+    z = encode_rows(model.eval(), ds, rows.numpy(), cache,
+                    {"model": model.cfg.model, "encoder_sha256": digest, "dataset": str(ds.folder)},
+                    progress=progress)
+    model.train()
+    latents = torch.full((len(ds), z.shape[1]), math.nan)
+    latents[rows] = torch.from_numpy(z)
+    return latents
 
 
 def _validate(model, val, batches, device, autocast) -> dict:

@@ -15,7 +15,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 
 from torchrl_pcjepa.data.dataset import Dataset, DatasetError, ranges_to_cloud
 
-__all__ = ["FRAMESKIP", "WindowSampler", "split_episodes", "TrainingWindows", "LatentWindows"]
+__all__ = ["FRAMESKIP", "WindowSampler", "split_episodes", "aligned_rows", "TrainingWindows", "LatentWindows"]
 
 FRAMESKIP = 5
 
@@ -31,6 +31,12 @@ def split_episodes(num_episodes: int, val_fraction: float = 0.1, seed: int = 0):
     return perm[n_val:].sort().values, perm[:n_val].sort().values
 
 
+def aligned_rows(dataset: Dataset, frameskip: int = FRAMESKIP) -> torch.Tensor:
+    """The rows whose step in their episode is a multiple of ``frameskip``: every frame of an
+    aligned window (:class:`WindowSampler` with ``aligned=True``) is one of them."""
+    return torch.cat([torch.arange(s, s + n, frameskip) for s, n in dataset.episode_bounds.tolist()])
+
+
 class WindowSampler(Sampler):
     """Samples window frame rows ``(B·T,)`` from the given episodes of a frame storage.
 
@@ -40,18 +46,24 @@ class WindowSampler(Sampler):
         steps: model steps T per window.
         frameskip: raw steps per model step.
         generator: for reproducible sampling.
+        aligned: start windows only at frames whose step in the episode is a multiple of
+            ``frameskip``, so that every frame drawn is one of those rows (a cache of latents for
+            a fifth of the frames then serves every window).
 
     A window needs ``frameskip·T + 1`` frames (its last action block must end inside the episode);
     shorter episodes are skipped, and a sampler left with none raises.
     """
 
     def __init__(self, bounds: torch.Tensor, episodes: torch.Tensor, steps: int,
-                 frameskip: int = FRAMESKIP, generator: torch.Generator | None = None) -> None:
+                 frameskip: int = FRAMESKIP, generator: torch.Generator | None = None,
+                 aligned: bool = False) -> None:
         super().__init__()
         self.steps, self.frameskip = int(steps), int(frameskip)
+        self.stride = self.frameskip if aligned else 1
         span = self.frameskip * self.steps + 1
         b = bounds[episodes]
         starts = b[:, 1] - span + 1  # valid window starts per episode
+        starts = torch.where(starts > 0, (starts + self.stride - 1) // self.stride, starts)
         keep = starts > 0
         if not keep.any():
             raise DatasetError(f"no episode is long enough for a window of {self.steps} model steps "
@@ -69,7 +81,7 @@ class WindowSampler(Sampler):
         """``n`` window start rows, uniform over all valid starts of the chosen episodes."""
         flat = torch.randint(self.total, (n,), generator=self.generator)
         ep = torch.searchsorted(self.offsets, flat, right=True) - 1
-        return self.episode_start[ep] + (flat - self.offsets[ep])
+        return self.episode_start[ep] + self.stride * (flat - self.offsets[ep])
 
     def sample(self, storage, batch_size: int):
         if batch_size % self.steps:
@@ -114,7 +126,7 @@ class TrainingWindows:
 
     def __init__(self, dataset: Dataset, steps: int, split: str = "train", batch_size: int = 128,
                  val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP,
-                 windows_per_clip: int = 1) -> None:
+                 windows_per_clip: int = 1, aligned: bool = False) -> None:
         if split not in ("train", "val"):
             raise ValueError(f"split must be 'train' or 'val', got {split!r}")
         if windows_per_clip < 1 or batch_size % windows_per_clip:
@@ -127,7 +139,7 @@ class TrainingWindows:
         self.dataset, self.steps, self.batch_size, self.frameskip = dataset, steps, batch_size, frameskip
         self.clips, self.clip_steps = batch_size // windows_per_clip, steps + windows_per_clip - 1
         self.sampler = WindowSampler(dataset.episode_bounds, ids, self.clip_steps, frameskip,
-                                     torch.Generator().manual_seed(seed + (split == "val")))
+                                     torch.Generator().manual_seed(seed + (split == "val")), aligned)
         self.buffer = dataset.replay_buffer(sampler=self.sampler, batch_size=self.clips * self.clip_steps)
         # a block is 5 raw actions side by side, so its statistics are the raw ones tiled
         self.mean = torch.tensor(dataset.meta.action_mean, dtype=torch.float32).repeat(frameskip)
@@ -153,7 +165,8 @@ class TrainingWindows:
 
 class LatentWindows(TrainingWindows):
     """Windows of precomputed per-frame latents ``latent (B, T, D)`` in place of clouds: the frozen
-    token grids of Vox-WM and frozen-wm, computed once for every row of the dataset.
+    token grids of Vox-WM and frozen-wm, computed once for every row of the dataset, or a frozen
+    point encoder's latents of the :func:`aligned_rows` only (``aligned=True``: windows start there).
 
     Examples:
         >>> grids = encode_rows(model, ds, np.arange(len(ds)), "runs/vox/tokens", key)  # doctest: +SKIP
@@ -162,11 +175,14 @@ class LatentWindows(TrainingWindows):
     """
 
     def __init__(self, dataset: Dataset, latents, steps: int, split: str = "train", batch_size: int = 128,
-                 val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP) -> None:
-        super().__init__(dataset, steps, split, batch_size, val_fraction, seed, frameskip)
+                 val_fraction: float = 0.1, seed: int = 0, frameskip: int = FRAMESKIP,
+                 aligned: bool = False) -> None:
+        super().__init__(dataset, steps, split, batch_size, val_fraction, seed, frameskip, aligned=aligned)
         self.latents = torch.as_tensor(latents)
         if self.latents.shape[0] != len(dataset):
             raise DatasetError(f"{len(self.latents)} latents for a dataset of {len(dataset)} frames")
+        if aligned and not torch.isfinite(self.latents[aligned_rows(dataset, frameskip)]).all():
+            raise DatasetError("latents of aligned frames, which the windows draw, are missing or not finite")
 
     def sample(self) -> TensorDict:
         b, t = self.batch_size, self.steps

@@ -119,6 +119,12 @@ class TrainConfig:
     # "random" (another valid point per cloud and call, so the encoder sees many centre sets of a
     # scan). Evaluation always starts at the first point.
     fps_start: str = "first"
+    # Train only the action embedder, the predictor and its projector, on latents of the frozen
+    # encoder of the ``--init-from`` model, encoded once (in eval mode, as planning encodes) for
+    # the frames of windows aligned to the frameskip. A CPU step then costs a few milliseconds
+    # instead of seconds, and the predictor learns the latents that planning will give it, not
+    # ones normalised by batch statistics of 32 windows.
+    frozen_encoder: bool = False
 
 
 @dataclass

@@ -54,6 +54,22 @@ class PointJEPA(nn.Module):
         self.predictor = Predictor(p, max_frames=max(cfg.train.window, p.context))
         self.pred_proj = Projector(p.width, p.projector_hidden)
         self.decoder = ActionDecoder(o, p.width, p.action_dim) if o.kind == "action" else None
+        if cfg.train.frozen_encoder:
+            for part in self.frozen_parts():
+                part.requires_grad_(False)
+
+    def frozen_parts(self) -> list[nn.Module]:
+        """The parts that ``TrainConfig.frozen_encoder`` keeps fixed (and in eval mode): the encoder,
+        its projector and the action decoder, whose loss only shapes the encoder."""
+        if not self.cfg.train.frozen_encoder:
+            return []
+        return [m for m in (self.encoder, self.projector, self.decoder) if m is not None]
+
+    def train(self, mode: bool = True) -> "PointJEPA":
+        super().train(mode)
+        for part in self.frozen_parts():
+            part.eval()
+        return self
 
     @property
     def context(self) -> int:
@@ -151,17 +167,25 @@ class PointJEPA(nn.Module):
         A batch of clips longer than the training window ``T`` (``TrainConfig.windows_per_clip``)
         is encoded frame by frame once and cut into every window it holds, ``(B·(L − T + 1), T)``:
         each window's loss is the one it would have alone, and a clip's frames are encoded once.
+        With a frozen encoder the batch holds its cached latents ``latent (B, T, D)`` instead, and
+        the loss is the prediction term alone (the objectives only shape the encoder).
         """
         steps, frames = self.cfg.train.window, batch["action"].shape[1]
         if frames < steps:
             raise ValueError(f"a training window has {steps} frames, the batch holds {frames}")
-        z = clip_windows(self.encode(batch["point_cloud"]), steps)
+        frozen = self.cfg.train.frozen_encoder
+        if frozen != ("latent" in batch.keys()):
+            raise ValueError("a model with a frozen encoder trains on cached latents ('latent'), "
+                             "any other on clouds ('point_cloud')")
+        z = clip_windows(batch["latent"] if frozen else self.encode(batch["point_cloud"]), steps)
         a = clip_windows(batch["action"], steps)
         ctx = self.context
         pred = F.mse_loss(self.predict(z[:, :ctx], a[:, :ctx]), z[:, 1:ctx + 1])
         out = {"pred": pred}
         o = self.cfg.objective
-        if o.kind == "sigreg":
+        if frozen:
+            out["loss"] = pred
+        elif o.kind == "sigreg":
             out["sigreg"] = sigreg(z.transpose(0, 1), o.sigreg_projections, o.sigreg_knots)
             out["loss"] = pred + o.sigreg_weight * out["sigreg"]
         else:
