@@ -7,8 +7,9 @@ The earlier step is the tokenizer as first written (``amax`` pooling, the second
 applies the pooled half of that linear map once per group (the same function). Today's step runs
 on independent windows and on the same number of windows cut from clips (``--windows-per-clip``:
 ``batch / clip`` clips of ``window + clip − 1`` model steps, each frame encoded once). All run in
-fp32, the CPU preset's precision; a last row runs today's step under bfloat16 autocast, which is
-faster on CPUs with AMX-BF16 but cannot resolve Two-Room's agent (see ``cpu_preset``). The steps
+fp32, the CPU preset's precision; a row runs today's step under bfloat16 autocast, which is
+faster on CPUs with AMX-BF16 but cannot resolve Two-Room's agent (see ``cpu_preset``), and a last
+one the predictor stage's step (``--frozen-encoder``) on the same windows' cached latents. The steps
 are timed alternately, so a machine shared with other jobs slows them alike; the table also splits
 today's step on independent windows into its parts.
 """
@@ -16,6 +17,7 @@ today's step on independent windows into its parts.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 import numpy as np
@@ -68,10 +70,15 @@ def main() -> None:
     clips = _windows(args.scene, args.batch // args.clip, cfg.train.window + args.clip - 1, seed=1)
     load = os.getloadavg()[0]
 
-    def step_fn(earlier: bool, precision: str = "fp32", batch=batch):
+    frozen_cfg = copy.deepcopy(cfg)
+    frozen_cfg.train.frozen_encoder = True
+    with torch.no_grad():
+        cached = {"latent": PointJEPA(cfg).eval().encode(batch["point_cloud"]), "action": batch["action"]}
+
+    def step_fn(earlier: bool, precision: str = "fp32", batch=batch, cfg=cfg):
         torch.manual_seed(0)
         model = PointJEPA(cfg).train()
-        opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.train.lr)
         autocast = precision_context(precision)
 
         def step():
@@ -91,8 +98,10 @@ def main() -> None:
         return step
 
     clip_row = f"today, {args.batch // args.clip} clips of {args.clip} windows (fp32)"
+    frozen_row = "predictor stage: frozen encoder, cached latents (fp32)"
     steps = {"earlier (fp32)": step_fn(True), "today (fp32)": step_fn(False),
-             clip_row: step_fn(False, batch=clips), "today, bf16 autocast": step_fn(False, "bf16")}
+             clip_row: step_fn(False, batch=clips), "today, bf16 autocast": step_fn(False, "bf16"),
+             frozen_row: step_fn(False, batch=cached, cfg=frozen_cfg)}
     for fn in steps.values():
         fn()  # numba and allocator warm-up
     times: dict = {k: [] for k in steps}
@@ -134,7 +143,8 @@ def main() -> None:
     print("| step | clouds encoded | s/step (median) | windows/s | ratio |")
     print("|---|---|---|---|---|")
     for k in steps:
-        n = clips["point_cloud"].shape[:2].numel() if k == clip_row else batch["point_cloud"].shape[:2].numel()
+        n = {clip_row: clips["point_cloud"].shape[:2].numel(), frozen_row: 0}.get(
+            k, batch["point_cloud"].shape[:2].numel())
         print(f"| {k} | {n} | {med[k]:.3f} | {windows / med[k]:.1f} | {med['earlier (fp32)'] / med[k]:.2f}x |")
     print("\n| part of today's fp32 step | s (median) |")
     print("|---|---|")

@@ -13,14 +13,23 @@ scene=${1:?usage: [MODEL=vox-wm|point-delta-jepa] scripts/reproduce.sh tworoom|r
 work=${2:-work}
 model=${MODEL:-point-lewm}
 episodes_per_seed=${EPISODES:-50}
+# The predictor stage: only the predictor trains, on the frozen encoder's cached latents
+# (--frozen-encoder, docs/models.md); 32 validation pairs' open-loop error choose best.json.
+predictor_stage="--frozen-encoder --batch-size 256 --lr 5e-4 --epochs 4 --steps-per-epoch 1000 --monitor-pairs 32 --monitor-episodes 0"
+# Stages after the first each start from the previous stage's best.json (--init-from).
+stages=()
 case "$model:$scene" in
   # Two-Room: FPS starts at random points while training (docs/deviations.md); 16 simulated
   # episodes per epoch choose best.json.
-  point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
+  point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2"
+    stages=("$predictor_stage --seed 2") ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
   # still at a quarter of its peak at the end; 8 simulated episodes per epoch choose best.json.
-  point-lewm:reacher) episodes=1000 train="--steps-per-epoch 500 --epochs 8 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
+  # Then 1,500 more end to end at a lower rate, and the predictor stage.
+  point-lewm:reacher) episodes=1000 train="--steps-per-epoch 500 --epochs 8 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0"
+    stages=("--lr 1e-4 --steps-per-epoch 500 --epochs 3 --schedule-epochs 6 --windows-per-clip 8 --monitor-episodes 8 --seed 1"
+            "$predictor_stage --seed 1") ;;
   # Point-LeWM on Push-T: clips of 8 windows, 3,000 steps of a 6,000-step schedule.
   point-lewm:pusht) episodes=1000 train="--steps-per-epoch 500 --epochs 6 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper; best.json by 16
@@ -43,6 +52,12 @@ pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
 # shellcheck disable=SC2086
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run" \
     --preset cpu $train --resume
+for i in "${!stages[@]}"; do
+  # shellcheck disable=SC2086
+  OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run-stage$((i + 2))" \
+      --preset cpu --init-from "$run/best.json" ${stages[$i]} --resume
+  run="$run-stage$((i + 2))"
+done
 # The checkpoint that planned best in training, under the name the project ships it as.
 ckpt="$work/checkpoints/$scene-$model-cpu"
 python -c "import sys; from torchrl_pcjepa.models import copy_world_model; copy_world_model(*sys.argv[1:])" \
