@@ -1,4 +1,7 @@
 import doctest
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -183,3 +186,13 @@ def test_the_encoder_draws_fps_starts_only_while_training_when_configured():
     cloud = torch.rand(1, 500, 3) * torch.tensor([2.0, 2.0, 0.3]) + torch.tensor([3.0, -1.0, -0.5])
     jepa.eval()
     assert torch.equal(jepa.encode(cloud), jepa.encode(cloud))  # evaluation: the first point, always
+
+
+def test_grouping_leaves_torch_on_the_threads_it_was_given():
+    # numba's OpenMP kernels once reset the process's threads to every core: torch asked for one
+    # thread ran on two, and beside other jobs its small matrix products ran 100x slower
+    code = ("import torch; from torchrl_pcjepa.models.grouping import group; torch.set_num_threads(1); "
+            "group(torch.rand(4, 500, 3), 16, 0.2, 8, 1); print(torch.get_num_threads())")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"

@@ -17,6 +17,8 @@ The fast paths are numba kernels, parallel over clouds; :func:`reference_fps` an
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numba
 import numpy as np
 import torch
@@ -116,6 +118,23 @@ def _fps_cloud(p, n, k, out, start):
         out[j] = out[j - n]
 
 
+@contextmanager
+def _torch_threads():
+    """Run numba's parallel kernels on torch's thread count, and leave that count as it was.
+
+    Numba's OpenMP layer shares libgomp with torch: left alone, its first parallel kernel sets the
+    process's OpenMP threads to every core, so a process that asked torch for one thread got two,
+    and beside other jobs its small matrix products then ran a hundred times slower.
+    """
+    threads = torch.get_num_threads()
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
 @numba.njit(cache=True, parallel=True)
 def _fps_batch(points, lengths, k, out, starts):
     """:func:`_fps_cloud` of every cloud of ``points (B, M, 3)``, the clouds spread over threads."""
@@ -156,7 +175,8 @@ def farthest_point_sample(points: Tensor, lengths: Tensor, k: int, starts: Tenso
     if len(n) == 1:
         _fps_cloud(p[0], n[0], k, out[0], first[0])
     else:
-        _fps_batch(p, n, k, out, first)
+        with _torch_threads():
+            _fps_batch(p, n, k, out, first)
     return torch.from_numpy(out)
 
 
@@ -295,7 +315,8 @@ def ball_query(points: Tensor, lengths: Tensor, centres: Tensor, radius: float, 
     if len(n) == 1:  # on this thread, as in farthest_point_sample
         _ball_one(p[0], bits[0], n[0], c[0], *args, out[0])
     else:
-        _ball_batch(p, bits, n, c, *args, out)
+        with _torch_threads():
+            _ball_batch(p, bits, n, c, *args, out)
     return torch.from_numpy(out)
 
 
