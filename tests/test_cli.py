@@ -127,6 +127,8 @@ def test_eval_output_folders_do_not_collide(tmp_path, capsys, monkeypatch):
 
 
 def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
+    import pytest
+
     from torchrl_pcjepa.data.collect import collect
 
     data = collect("reacher", 1, tmp_path / "d", max_steps=30, progress=False)
@@ -140,6 +142,12 @@ def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
         err = capsys.readouterr().err
         assert named in err and "Traceback" not in err and err.count("\n") == 1, err
     meta.write_bytes(good)
+    train = ["train", "--data", str(data.folder), "--out", str(tmp_path / "r"), "--frozen-encoder"]
+    assert main([*train, "--model", "point-lewm"]) == 2
+    err = capsys.readouterr().err
+    assert "name the model whose encoder to freeze" in err and "Traceback" not in err, err
+    with pytest.raises(SystemExit, match="--frozen-encoder applies to the point models"):
+        main([*train, "--model", "vox-wm"])
     blocked = tmp_path / "a-file"  # an output folder that cannot be made, whoever runs the tests
     blocked.write_text("")
     assert main(["eval", "--data", str(data.folder), "--policy", "random", "--seeds", "1", "--episodes", "1",
