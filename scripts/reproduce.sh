@@ -23,7 +23,8 @@ case "$model:$scene" in
   # episodes per epoch choose best.json.
   point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2"
     stages=("$predictor_stage --seed 2") ;;
-  point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0" ;;
+  point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0"
+    stages=("$predictor_stage --seed 0") ;;
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
   # still at a quarter of its peak at the end; 8 simulated episodes per epoch choose best.json.
   # Then 1,500 more end to end at a lower rate, and the predictor stage.
