@@ -21,8 +21,7 @@ stages=()
 case "$model:$scene" in
   # Two-Room: FPS starts at random points while training (docs/deviations.md); 16 simulated
   # episodes per epoch choose best.json.
-  point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2"
-    stages=("$predictor_stage --seed 2") ;;
+  point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0"
     stages=("$predictor_stage --seed 0") ;;
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
