@@ -34,7 +34,8 @@ case "$model:$scene" in
   point-lewm:pusht) episodes=1000 train="--steps-per-epoch 500 --epochs 6 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper; best.json by 16
   # (Two-Room) or 8 (Reacher) simulated episodes per epoch.
-  point-delta-jepa:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 1000 --windows-per-clip 4 --monitor-episodes 16 --seed 0" ;;
+  point-delta-jepa:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 1000 --windows-per-clip 4 --monitor-episodes 16 --seed 0"
+    stages=("$predictor_stage --seed 0") ;;
   point-delta-jepa:reacher) episodes=1000 train="--steps-per-epoch 400 --epochs 4 --schedule-epochs 8 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
