@@ -193,8 +193,11 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
             raise ValueError(f"--init-from {init_from}: that model's configuration differs from this run's "
                              "(only the training settings may change)")
         model.load_state_dict(init.model.state_dict())
-    if saved is not None and frozen:
-        model.load_state_dict(saved["model"])  # the frozen encoder whose latents the run trains on
+    if saved is not None:
+        # Through from_dict, so that a run saved before a setting existed compares with its default.
+        if config_from_dict(saved["config"]).to_dict() != cfg.to_dict():
+            raise ValueError(f"--resume: {out} was started with another configuration")
+        model.load_state_dict(saved["model"])  # before encoding: a frozen encoder's latents are its own
     if token:
         grids = encode_rows(model, ds, np.arange(len(ds)), token_cache or out / "tokens",
                             {"model": cfg.model, "tokens": asdict(cfg.tokens), "dataset": str(ds.folder)},
@@ -225,10 +228,6 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         print(f"--resume: {out} holds no trainer.pt (no checkpoint was completed); starting from step 0",
               file=sys.stderr)
     if saved is not None:
-        # Through from_dict, so that a run saved before a setting existed compares with its default.
-        if config_from_dict(saved["config"]).to_dict() != cfg.to_dict():
-            raise ValueError(f"--resume: {out} was started with another configuration")
-        model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["optimizer"])
         sched.load_state_dict(saved["scheduler"])
         if len(saved["rngs"]) != world:
