@@ -47,8 +47,10 @@ TOKEN_KINDS = ("vox-wm", "frozen-wm")
 # takes the best grid of at most about 75 cells. Two-Room: 5×5×3 0.773 (the paper's 10×9×3 0.773,
 # 10×9×1 0.769, 7×6×3 0.531): above the floor layer a cell holds the agent's returns alone, whose
 # mean offsets place it within the cell. Reacher: 8×8×1 0.835 (8×8×4 0.803, 6×6×2 0.803, 4×4×4
-# 0.58). Cube: 6×6×2 0.415 (8×8×4 0.389, 4×4×4 0.29). Push-T: 6×6×2, not yet checked on data.
-CPU_GRID_DIMS = {"cube": (6, 6, 2), "reacher": (8, 8, 1), "pusht": (6, 6, 2), "tworoom": (5, 5, 3)}
+# 0.58). Cube: 6×6×2 0.415 (8×8×4 0.389, 4×4×4 0.29). Push-T (agent and block): 5×5×3 0.757
+# (6×6×2 0.671, 8×8×1 0.657, 9×8×1 0.652, the paper's 12×11×2 0.655): the layers above the floor
+# separate the block's returns from the agent's.
+CPU_GRID_DIMS = {"cube": (6, 6, 2), "reacher": (8, 8, 1), "pusht": (5, 5, 3), "tworoom": (5, 5, 3)}
 
 
 @dataclass
