@@ -19,9 +19,10 @@ predictor_stage="--frozen-encoder --batch-size 256 --lr 5e-4 --epochs 4 --steps-
 # Stages after the first each start from the previous stage's best.json (--init-from).
 stages=()
 case "$model:$scene" in
-  # Two-Room: FPS starts at random points while training (docs/deviations.md); 16 simulated
-  # episodes per epoch choose best.json.
-  point-lewm:tworoom) episodes=2000 train="--epochs 4 --schedule-epochs 8 --fps-start random --monitor-episodes 16 --seed 2" ;;
+  # Two-Room: FPS from the first point, as the paper; 400 steps of a 1,600-step schedule (the
+  # learning rate still near its peak), then the predictor stage.
+  point-lewm:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 400 --fps-start first --monitor-episodes 16 --seed 0"
+    stages=("$predictor_stage --seed 0") ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0"
     stages=("$predictor_stage --seed 0") ;;
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
@@ -44,7 +45,7 @@ case "$model:$scene" in
   vox-wm:cube) episodes=400 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
   *) echo "no shipped $model model for scene $scene" >&2; exit 2 ;;
 esac
-if [ "$model:$scene" = point-lewm:tworoom ] || [ "$model:$scene" = point-lewm:cube ]; then
+if [ "$model:$scene" = point-lewm:cube ]; then
   train="--steps-per-epoch 150 --max-steps 300 $train"
 fi
 data="$work/data/$scene" run="$work/runs/$scene-$model"
