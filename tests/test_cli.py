@@ -156,6 +156,17 @@ def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
     assert "a-file" in err and "Traceback" not in err
 
 
+def test_a_training_run_names_the_rule_that_chose_its_best_checkpoint(tmp_path):
+    from torchrl_pcjepa.cli import train_summary
+
+    (tmp_path / "best.json").write_text("{}")
+    row = {"step": 40, "open_loop_error": 0.3}
+    assert "best by open-loop error on the validation pairs" in train_summary(row, tmp_path, 0)
+    assert "best by simulated planning success, then open-loop error" in train_summary(row, tmp_path, 8)
+    (tmp_path / "best.json").unlink()
+    assert "best" not in train_summary(row, tmp_path, 8)
+
+
 def test_progress_into_a_log_is_not_a_flood_of_updates():
     import io
     import time

@@ -95,12 +95,19 @@ def _cmd_train(args) -> None:
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
                 max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
                 monitor_episodes=args.monitor_episodes, token_cache=args.token_cache)
-    out = Path(args.out)
+    print(train_summary(row, Path(args.out), args.monitor_episodes))
+
+
+def train_summary(row: dict, out: Path, monitor_episodes: int) -> str:
+    """The line a finished training run prints: its last signals and where its models are, with the
+    rule that chose ``best.json`` (no simulated episodes: the open-loop error alone)."""
     signals = ", ".join(f"{k} {row[k]:.3g}" for k in ("val_pred", "open_loop_error", "success") if k in row)
-    print(f"trained to step {row.get('step', '?')}" + (f" ({signals})" if signals else "") +
-          f"; last model {out / 'model.json'}" +
-          (f", best by planning success {out / 'best.json'}" if (out / "best.json").exists() else "") +
-          f"; per-epoch log {out / 'log.jsonl'}")
+    rule = ("simulated planning success, then open-loop error" if monitor_episodes
+            else "open-loop error on the validation pairs")
+    return (f"trained to step {row.get('step', '?')}" + (f" ({signals})" if signals else "") +
+            f"; last model {out / 'model.json'}" +
+            (f", best by {rule} {out / 'best.json'}" if (out / "best.json").exists() else "") +
+            f"; per-epoch log {out / 'log.jsonl'}")
 
 
 def _cmd_train_goal(args) -> None:
