@@ -16,13 +16,15 @@ episodes_per_seed=${EPISODES:-50}
 # The predictor stage: only the predictor trains, on the frozen encoder's cached latents
 # (--frozen-encoder, docs/models.md); 32 validation pairs' open-loop error choose best.json.
 predictor_stage="--frozen-encoder --batch-size 256 --lr 5e-4 --epochs 4 --steps-per-epoch 1000 --monitor-pairs 32 --monitor-episodes 0"
-# Stages after the first each start from the previous stage's best.json (--init-from).
-stages=()
+# Each stage starts (--init-from) from the previous stage's best.json; the first from the first
+# run's $first_stage_from.json.
+stages=() first_stage_from=best
 case "$model:$scene" in
-  # Two-Room: FPS from the first point, as the paper; 400 steps of a 1,600-step schedule (the
-  # learning rate still near its peak), then the predictor stage.
-  point-lewm:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 400 --fps-start first --monitor-episodes 16 --seed 0"
-    stages=("$predictor_stage --seed 0") ;;
+  # Two-Room: FPS from the first point, as the paper; 800 steps of a 1,600-step schedule (the
+  # learning rate at half its peak), then the predictor stage from the last step's model
+  # (16 simulated episodes cannot rank steps 600 and 800: both read 5 of 16).
+  point-lewm:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 800 --fps-start first --monitor-episodes 16 --seed 0"
+    first_stage_from=model stages=("$predictor_stage --seed 0") ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0"
     stages=("$predictor_stage --seed 0") ;;
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
@@ -54,11 +56,12 @@ pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
 # shellcheck disable=SC2086
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run" \
     --preset cpu $train --resume
+from=$first_stage_from
 for i in "${!stages[@]}"; do
   # shellcheck disable=SC2086
   OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run-stage$((i + 2))" \
-      --preset cpu --init-from "$run/best.json" ${stages[$i]} --resume
-  run="$run-stage$((i + 2))"
+      --preset cpu --init-from "$run/$from.json" ${stages[$i]} --resume
+  run="$run-stage$((i + 2))" from=best
 done
 # The checkpoint that planned best in training, under the name the project ships it as.
 ckpt="$work/checkpoints/$scene-$model-cpu"
