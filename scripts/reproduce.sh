@@ -44,6 +44,7 @@ case "$model:$scene" in
   # validation pairs (a simulated check per epoch would cost more than the training).
   vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
   vox-wm:reacher) episodes=1000 train="--epochs 4 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
+  vox-wm:pusht) episodes=1000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
   vox-wm:cube) episodes=400 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
   *) echo "no shipped $model model for scene $scene" >&2; exit 2 ;;
 esac
