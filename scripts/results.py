@@ -96,15 +96,13 @@ def plot(results: list[dict], path: Path) -> None:
     for j, r in enumerate(results):
         ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER[r["kind"]][r["scene"]]], marker="D", s=45,
                    color="tab:red", edgecolors="k", zorder=3, label="paper, Table 2 (same bar)" if j == 0 else None)
-    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}" for r in results])
+    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}\n{r['seeds']} × {r['episodes']}" for r in results])
     ax.set_ylim(0, 112)  # room for a bar's sd above 100 %
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success % (mean ± sd over seeds)")
-    n = {(r["seeds"], r["episodes"]) for r in results}
-    ax.set_title("Planning success on the paper's protocol" +
-                 (f" ({n.pop()[0]} seeds × {results[0]['episodes']} episodes)" if len(n) == 1 else
-                  " (seeds × episodes per bar: docs/results.md)"), fontsize=10)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title("Planning success on the paper's protocol (seeds × episodes under each pair)", fontsize=10,
+                 pad=26)
+    ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0, 1.0), ncol=4, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -123,6 +121,9 @@ def main() -> None:
                    if (r["scene"], r["model"]) not in measured] + results
     if not results:
         ap.error("nothing to tabulate: give --pair or --keep")
+    # scene by scene, shipped models first
+    order = list(TITLES)
+    results.sort(key=lambda r: (order.index(r["scene"]), not r.get("shipped", True), r["model"]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results_table.md").write_text(table(results) + "\n")
