@@ -354,3 +354,11 @@ def test_the_results_table_keeps_rows_whose_evaluations_are_gone(tmp_path):
     assert (out / "results.png").stat().st_size > 0
     empty = subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], env=env, capture_output=True, text=True)
     assert empty.returncode == 2 and "nothing to tabulate" in empty.stderr
+    # scene by scene in the paper's order, shipped models before measured ones
+    cube = {**kept[0], "scene": "cube", "model": "cube-point-lewm-cpu.json", "kind": "point-lewm"}
+    measured = {**kept[0], "model": "measured/tworoom-old.json", "shipped": False}
+    (tmp_path / "rows.json").write_text(json.dumps([cube, measured, kept[0]]))
+    subprocess.run([sys.executable, str(script), "--keep", str(tmp_path / "rows.json"), "--out", str(out)],
+                   check=True, env=env, capture_output=True)
+    assert [r["model"] for r in json.loads((out / "results_rows.json").read_text())] == [
+        "tworoom-vox-wm-cpu.json", "measured/tworoom-old.json", "cube-point-lewm-cpu.json"]
