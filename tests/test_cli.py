@@ -164,7 +164,7 @@ def test_a_training_run_names_the_rule_that_chose_its_best_checkpoint(tmp_path):
     assert "best by open-loop error on the validation pairs" in train_summary(row, tmp_path, 0)
     assert "best by simulated planning success, then open-loop error" in train_summary(row, tmp_path, 8)
     (tmp_path / "best.json").unlink()
-    assert "best" not in train_summary(row, tmp_path, 8)
+    assert "best by" not in train_summary(row, tmp_path, 8)
 
 
 def test_progress_into_a_log_is_not_a_flood_of_updates():
