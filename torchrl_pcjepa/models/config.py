@@ -37,7 +37,7 @@ class SceneGeometry:
 SCENE_GEOMETRY = {
     "cube": SceneGeometry(512, 0.03, (1.27, 0.0, 0.25), 0.75, cpu_tokens=128),
     "tworoom": SceneGeometry(256, 0.15, (4.29, 0.0, 0.29), 1.77, cpu_tokens=128),
-    "pusht": SceneGeometry(256, 0.18, (4.88, 0.0, 0.33), 2.01, cpu_tokens=64),
+    "pusht": SceneGeometry(256, 0.18, (4.88, 0.0, 0.33), 2.01, cpu_tokens=256),
     "reacher": SceneGeometry(256, 0.04, (0.98, 0.0, 0.17), 0.48, cpu_tokens=64),
 }
 
