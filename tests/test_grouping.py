@@ -196,3 +196,39 @@ def test_grouping_leaves_torch_on_the_threads_it_was_given():
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"
+
+
+def _frames_holding_each_moving_body(scene: str, tokens: int, frames: int = 20) -> dict[str, float]:
+    """Share of reset frames in which some token's ball holds a return of each moving body."""
+    import mujoco
+    import numpy as np
+
+    from torchrl_pcjepa.models.config import SCENE_GEOMETRY
+
+    env = make_env(scene, seed=0)
+    m, radius = env.scene.model, SCENE_GEOMETRY[scene].radius
+    weld = m.body_weldid[m.geom_bodyid]
+    held: dict[str, list[bool]] = {}
+    for _ in range(frames):
+        env.reset()
+        hit = env.sensor.cast(env.scene.pose(env.scene.get_state()))
+        valid = hit.dist >= 0
+        geom = np.maximum(hit.geom, 0)
+        body = weld[geom][valid]
+        points, lengths = pack_valid(torch.from_numpy(env.sensor.to_points(hit.dist)).float())
+        balls = ball_query(points, lengths, farthest_point_sample(points, lengths, tokens), radius, 16)
+        in_balls = np.unique(body[balls.flatten().numpy()])
+        for b in np.unique(body[env.sensor.moving[geom][valid]]):
+            held.setdefault(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b), []).append(b in in_balls)
+    return {name: float(np.mean(v)) for name, v in held.items()}
+
+
+def test_the_cpu_preset_tokens_see_the_pusht_pusher():
+    # Push-T's CPU preset once took 64 FPS centres: their balls held a pusher return in about half
+    # the frames (in 22 % of the dataset's), so no Push-T model could learn what the pusher does
+    from torchrl_pcjepa.models.config import SCENE_GEOMETRY
+
+    held = _frames_holding_each_moving_body("pusht", SCENE_GEOMETRY["pusht"].cpu_tokens)
+    assert set(held) == {"agent", "block"}
+    assert min(held.values()) >= 0.9, held
+    assert _frames_holding_each_moving_body("pusht", 64)["agent"] < 0.8  # what the check catches
