@@ -76,6 +76,13 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _variant(row: dict) -> str:
+    """What a card's name adds to its scene and model (``measured/pusht-point-lewm-cpu-256-tokens``:
+    " (256 tokens)"), so that two bars of one scene and model read apart."""
+    rest = Path(row["model"]).stem.removeprefix(f"{row['scene']}-{row['kind']}-cpu").strip("-")
+    return f" ({rest.replace('-', ' ')})" if rest else ""
+
+
 def plot(results: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -96,7 +103,8 @@ def plot(results: list[dict], path: Path) -> None:
     for j, r in enumerate(results):
         ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER[r["kind"]][r["scene"]]], marker="D", s=45,
                    color="tab:red", edgecolors="k", zorder=3, label="paper, Table 2 (same bar)" if j == 0 else None)
-    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}\n{r['seeds']} × {r['episodes']}" for r in results])
+    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}{_variant(r)}\n{r['seeds']} × {r['episodes']}"
+                      for r in results])
     ax.set_ylim(0, 112)  # room for a bar's sd above 100 %
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success % (mean ± sd over seeds)")

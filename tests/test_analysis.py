@@ -362,3 +362,14 @@ def test_the_results_table_keeps_rows_whose_evaluations_are_gone(tmp_path):
                    check=True, env=env, capture_output=True)
     assert [r["model"] for r in json.loads((out / "results_rows.json").read_text())] == [
         "tworoom-vox-wm-cpu.json", "measured/tworoom-old.json", "cube-point-lewm-cpu.json"]
+
+
+def test_results_plot_labels_tell_two_cards_of_one_scene_and_model_apart():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("results_script", Path(__file__).resolve().parents[1] / "scripts" / "results.py")
+    results = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(results)
+    row = {"scene": "pusht", "kind": "point-lewm"}
+    assert results._variant({**row, "model": "measured/pusht-point-lewm-cpu-256-tokens.json"}) == " (256 tokens)"
+    assert results._variant({**row, "model": "measured/pusht-point-lewm-cpu.json"}) == ""
