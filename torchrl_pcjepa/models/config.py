@@ -204,8 +204,8 @@ def cpu_preset(cfg: WorldModelConfig) -> WorldModelConfig:
 
     Sizes and why: a quarter or half of the tokens (``SceneGeometry.cpu_tokens``: 64, 128 on Cube
     and Two-Room), since grouping and attention cost grow with them, and that many metric balls
-    still reach the moving entities; Push-T keeps the paper's 256, since fewer balls miss its small
-    pusher in many frames (tested); 16 points per ball; a 96-wide,
+    still reach the moving entities; Push-T keeps the paper's 256, since with fewer its small
+    pusher lies in no ball in many frames (tested); 16 points per ball; a 96-wide,
     4-deep, 3-head trunk (0.51 M parameters against 5.5 M); a 3-block predictor of 4 heads × 32 with
     a 384 MLP (0.54 M against 10.8 M) at the encoder's latent width; projector hidden 512 (1.27 M
     parameters in all); learning rate 3e-4 and batch 32 windows, since a small model trained for
