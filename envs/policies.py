@@ -19,6 +19,7 @@ the ``rng`` argument, so an episode is a function of the task and the seed alone
 from __future__ import annotations
 
 import contextlib
+import inspect
 
 import numpy as np
 
@@ -211,6 +212,23 @@ class PushTExpert(DataPolicy):
     pusher's radius is the obstacle) and then pushes. Once the T is within ``place_px`` / ``place_rad``
     of the goal pose it walks to the goal's pusher position without touching it. Actions are relative PD
     targets, ``a = clip((waypoint - agent) / 100, -1, 1)``, plus Gaussian noise of std ``noise``.
+
+    With ``noise_max`` each episode draws its own noise std uniformly in ``[noise, noise_max]``, so one
+    collection holds clean pushes beside near-random ones: a world model trained on it has seen the
+    action sequences a planner proposes, not only the expert's (at ``noise_max=0.6`` the noise
+    outweighs the largest deliberate step, ``max_move / 100 = 0.4``).
+
+    Examples:
+        >>> from envs.pusht import PushT
+        >>> scene, rng = PushT(), np.random.default_rng(0)
+        >>> scene.reset_to(*scene.sample_task(rng))
+        >>> policy = PushTExpert(noise=0.1, noise_max=0.6)
+        >>> levels = []
+        >>> for _ in range(3):
+        ...     policy.reset(scene, rng)
+        ...     levels.append(policy.episode_noise)
+        >>> all(0.1 <= n <= 0.6 for n in levels), len(set(levels))
+        (True, 3)
     """
 
     name = "pusht"
@@ -218,10 +236,14 @@ class PushTExpert(DataPolicy):
     def __init__(self, noise: float = 0.1, push_depth: float = 20.0, max_move: float = 40.0,
                  angle_weight: float = 1.0, walk_cost: float = 0.002, commit: int = 12,
                  switch_margin: float = 0.25, place_px: float = 8.0, place_rad: float = 0.15,
-                 spin_cost: float = 0.3):
+                 spin_cost: float = 0.3, noise_max: float | None = None):
         from envs import pusht as P
         self._P = P
         self.noise = float(noise)
+        if noise_max is not None and not noise_max >= self.noise:
+            raise ValueError(f"noise_max must be >= noise ({self.noise}), got {noise_max}")
+        self.noise_max = None if noise_max is None else float(noise_max)
+        self.episode_noise = self.noise
         self.push_depth = float(push_depth)
         self.max_move = float(max_move)
         self.angle_weight = float(angle_weight)
@@ -252,6 +274,8 @@ class PushTExpert(DataPolicy):
 
     def reset(self, scene, rng) -> None:
         self._contact, self._held = None, 0
+        if self.noise_max is not None:  # drawn only then, so the default datasets keep their streams
+            self.episode_noise = float(rng.uniform(self.noise, self.noise_max))
 
     # -- geometry ---------------------------------------------------------------------------------
     @staticmethod
@@ -417,8 +441,8 @@ class PushTExpert(DataPolicy):
         goal = np.asarray(scene.goal_state, dtype=np.float64)
         target = self.waypoint(state, goal)
         action = (target - state[0:2]) / self._P.ACTION_SCALE
-        if self.noise > 0:
-            action = action + rng.normal(0.0, self.noise, size=2)
+        if self.episode_noise > 0:
+            action = action + rng.normal(0.0, self.episode_noise, size=2)
         return self._out(action, 2)
 
 
@@ -549,6 +573,8 @@ POLICIES = {"tworoom": TwoRoomExpert, "pusht": PushTExpert, "reacher": ReacherRa
 def make_policy(name: str, **kwargs) -> DataPolicy:
     """The data policy of a scene by name; ``kwargs`` go to its constructor.
 
+    An argument the policy does not take is refused with the ones it does.
+
     Examples:
         >>> type(make_policy("reacher")).__name__
         'ReacherRandom'
@@ -556,7 +582,16 @@ def make_policy(name: str, **kwargs) -> DataPolicy:
         Traceback (most recent call last):
         ...
         ValueError: unknown policy 'maze'; valid names: cube, pusht, reacher, tworoom
+        >>> make_policy("tworoom", noise=0.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: the tworoom data policy takes no argument 'noise'; it takes: action_noise, repeat_prob, door_tol
     """
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; valid names: {', '.join(sorted(POLICIES))}")
+    params = list(inspect.signature(POLICIES[name]).parameters)
+    for key in kwargs:
+        if key not in params:
+            raise ValueError(f"the {name} data policy takes no argument {key!r}; it takes: "
+                             f"{', '.join(params) or 'none'}")
     return POLICIES[name](**kwargs)

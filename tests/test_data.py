@@ -131,6 +131,23 @@ def test_a_killed_collection_resumes_with_no_episode_lost_or_duplicated(tmp_path
     assert resumed.frames["episode"].unique().tolist() == list(range(12))
 
 
+def test_policy_arguments_reach_the_workers_and_fix_the_dataset(tmp_path):
+    """collect's policy arguments change the episodes, are recorded, and a resume with others is refused."""
+    plain = collect("pusht", 2, tmp_path / "plain", seed=0, workers=1, max_steps=20, progress=False)
+    noisy = collect("pusht", 2, tmp_path / "noisy", seed=0, workers=2, max_steps=20, progress=False,
+                    policy_kwargs={"noise": 0.5})
+    assert noisy.meta.extra["policy"] == {"noise": 0.5} and plain.meta.extra["policy"] == {}
+    d_plain = plain.frames["action"][~plain.frames["is_last"]].std()
+    d_noisy = noisy.frames["action"][~noisy.frames["is_last"]].std()
+    assert d_noisy > d_plain + 0.1
+    with pytest.raises(DatasetError, match="different dataset.*origin"):
+        collect("pusht", 2, tmp_path / "noisy", seed=0, workers=1, max_steps=20, progress=False,
+                policy_kwargs={"noise": 0.3})
+    with pytest.raises(ValueError, match="takes no argument 'nois'"):
+        collect("pusht", 2, tmp_path / "bad", seed=0, max_steps=20, progress=False, policy_kwargs={"nois": 1})
+    assert not (tmp_path / "bad").exists()
+
+
 def test_bad_folders_are_named(tmp_path):
     with pytest.raises(DatasetError, match="does not exist"):
         open_dataset(tmp_path / "nothing")

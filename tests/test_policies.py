@@ -182,6 +182,42 @@ def test_pusht_expert_walks_around_the_tee(scenes):
     assert states[-1, 3] < 256.0 - 15.0  # and the T went up
 
 
+def test_pusht_expert_with_noise_max_mixes_clean_and_noisy_episodes(scenes):
+    """Each episode draws its noise std in [noise, noise_max]; the step noise follows that level."""
+    scene = get_scene(scenes, "pusht")
+    clean = make_policy("pusht", noise=0.0)
+    mixed = make_policy("pusht", noise=0.0, noise_max=0.6)
+    rng = np.random.default_rng(3)
+    levels, spread = [], []
+    for _ in range(12):
+        start, goal = scene.sample_task(rng)
+        scene.reset_to(start, goal)
+        mixed.reset(scene, rng)
+        clean.reset(scene, rng)
+        levels.append(mixed.episode_noise)
+        # the same state, with and without the episode's noise: the difference is the noise alone
+        spread.append(np.std([mixed.act(scene, rng) - clean.act(scene, rng) for _ in range(200)]))
+    levels, spread = np.array(levels), np.array(spread)
+    assert levels.min() >= 0.0 and levels.max() <= 0.6 and levels.max() - levels.min() > 0.2
+    # clipping to [-1, 1] shrinks the largest levels a little
+    assert np.corrcoef(levels, spread)[0, 1] > 0.95 and np.all(spread <= levels + 0.03)
+    with pytest.raises(ValueError, match="noise_max must be >= noise"):
+        make_policy("pusht", noise=0.2, noise_max=0.1)
+
+
+def test_pusht_expert_without_noise_max_keeps_its_random_stream(scenes):
+    """A collection of the default expert is unchanged by the noise_max option (no extra draw)."""
+    scene = get_scene(scenes, "pusht")
+    a = rollout(scene, make_policy("pusht"), np.random.default_rng(5), 30)[3]
+    b = rollout(scene, make_policy("pusht", noise=0.1, noise_max=None), np.random.default_rng(5), 30)[3]
+    np.testing.assert_array_equal(a, b)
+
+
+def test_make_policy_refuses_an_argument_the_policy_does_not_take():
+    with pytest.raises(ValueError, match="takes no argument 'noise'.*action_noise"):
+        make_policy("tworoom", noise=0.5)
+
+
 # -- Reacher -----------------------------------------------------------------------------------------
 def test_reacher_actions_uniform(scenes):
     scene = get_scene(scenes, "reacher")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -56,7 +57,7 @@ def _cmd_collect(args) -> None:
     from torchrl_pcjepa.data.collect import collect
 
     ds = collect(args.env, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                 max_steps=args.max_steps)
+                 max_steps=args.max_steps, policy_kwargs=dict(args.policy))
     reached = [ok for _, _, ok in ds.meta.episodes]
     print(f"wrote {len(ds)} frames in {len(reached)} episodes to {args.out}; "
           f"{100 * sum(reached) / len(reached):.0f} % reached their goal; "
@@ -213,6 +214,17 @@ def _at_least(low: int):
 COUNT, NATURAL = _at_least(1), _at_least(0)
 
 
+def _policy_arg(text: str) -> tuple:
+    """An argparse type: ``KEY=VALUE`` with VALUE read as JSON (a number, true, null) or else as text."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, e.g. noise_max=0.6, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def _eval_out(args) -> str:
     """A default output folder per model, planner, policy and degradation, so that runs do not collide."""
     if args.policy == "random":
@@ -271,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=NATURAL, default=0, help="episode i is seeded by seed and i")
     c.add_argument("--workers", type=COUNT, default=2, help="processes (MuJoCo ray casting holds the GIL)")
     c.add_argument("--max-steps", type=COUNT, default=None, help="episode cap (None: the scene's)")
+    c.add_argument("--policy", type=_policy_arg, action="append", default=[], metavar="KEY=VALUE",
+                   help="an argument of the scene's data policy (repeatable), e.g. noise_max=0.6 "
+                        "for Push-T episodes whose noise std is drawn in [0.1, 0.6]")
     c.set_defaults(func=_cmd_collect)
 
     rs = command("resense", help="cast the sensor on every recorded state of a dataset or HDF5 file")

@@ -42,18 +42,22 @@ PROTOCOLS = {
 _WORKER: dict = {}
 
 
-def _worker_env(name: str):
-    if name not in _WORKER:
+def _worker_env(name: str, policy_kwargs: tuple):
+    if (name, policy_kwargs) not in _WORKER:
         from envs.policies import make_policy
         from torchrl_pcjepa.env import make_env
 
-        _WORKER[name] = (make_env(name, ranges=True), make_policy(name))
-    return _WORKER[name]
+        _WORKER[name, policy_kwargs] = (make_env(name, ranges=True), make_policy(name, **dict(policy_kwargs)))
+    return _WORKER[name, policy_kwargs]
 
 
-def run_episode(name: str, seed: int, episode: int, max_steps: int | None = None) -> tuple[dict, bool]:
-    """Record one episode: ``(columns as numpy arrays, reached the goal)``."""
-    env, policy = _worker_env(name)
+def run_episode(name: str, seed: int, episode: int, max_steps: int | None = None,
+                policy_kwargs: tuple = ()) -> tuple[dict, bool]:
+    """Record one episode: ``(columns as numpy arrays, reached the goal)``.
+
+    ``policy_kwargs`` are the data policy's constructor arguments as ``(name, value)`` pairs.
+    """
+    env, policy = _worker_env(name, tuple(policy_kwargs))
     protocol = PROTOCOLS[name]
     max_steps = max_steps or protocol.max_steps
     rng = np.random.default_rng([seed, episode])
@@ -93,22 +97,30 @@ def _episode_td(cols: dict, episode: int, dims: tuple) -> TensorDict:
 
 
 def collect(name: str, episodes: int, out, seed: int = 0, workers: int = 2,
-            max_steps: int | None = None, progress: bool = True):
+            max_steps: int | None = None, progress: bool = True, policy_kwargs: dict | None = None):
     """Collect ``episodes`` episodes of scene ``name`` into the dataset folder ``out`` (resumable).
+
+    ``policy_kwargs`` go to the scene's data policy (:func:`envs.policies.make_policy`), e.g.
+    ``{"noise_max": 0.6}`` for Push-T episodes of mixed noise; they are part of the dataset's
+    origin, so resuming a collection with other ones is refused.
 
     Returns the finished :class:`~torchrl_pcjepa.data.dataset.Dataset`.
     """
+    from envs.policies import make_policy
     from torchrl_pcjepa.env import ENV_NAMES, make_env
 
     if name not in PROTOCOLS:
         raise ValueError(f"unknown env {name!r}; valid names: {', '.join(ENV_NAMES)}")
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    kwargs = tuple(sorted((policy_kwargs or {}).items()))
+    make_policy(name, **dict(kwargs))  # a bad argument fails here, not in every worker
     steps = max_steps or PROTOCOLS[name].max_steps
     env = make_env(name)
-    writer = DatasetWriter.create(Path(out), env, episodes, episodes * (steps + 1),
-                                  origin=f"collect:{name}:seed={seed}:max_steps={steps}",
-                                  extra={"seed": seed, "max_steps": steps})
+    # The default policy adds nothing, so datasets collected before policy arguments existed resume.
+    origin = f"collect:{name}:seed={seed}:max_steps={steps}" + "".join(f":{k}={v!r}" for k, v in kwargs)
+    writer = DatasetWriter.create(Path(out), env, episodes, episodes * (steps + 1), origin=origin,
+                                  extra={"seed": seed, "max_steps": steps, "policy": dict(kwargs)})
     dims = (env.scene.state_dim, env.scene.action_dim, env.scene.target_dim, env.sensor.num_rays)
     todo = list(range(writer.episodes_done, episodes))
     bar = progress_bar(total=episodes, initial=writer.episodes_done, desc=f"collecting {name}",
@@ -117,7 +129,7 @@ def collect(name: str, episodes: int, out, seed: int = 0, workers: int = 2,
         with process_pool(workers) as pool:
             # map keeps submission order, so episodes land in the file in id order
             results = pool.map(run_episode, [name] * len(todo), [seed] * len(todo), todo,
-                               [steps] * len(todo))
+                               [steps] * len(todo), [kwargs] * len(todo))
             for ep, (cols, success) in zip(todo, results):
                 writer.append(_episode_td(cols, ep, dims), success)
                 bar.update(1)
