@@ -373,3 +373,20 @@ def test_results_plot_labels_tell_two_cards_of_one_scene_and_model_apart():
     row = {"scene": "pusht", "kind": "point-lewm"}
     assert results._variant({**row, "model": "measured/pusht-point-lewm-cpu-256-tokens.json"}) == " (256 tokens)"
     assert results._variant({**row, "model": "measured/pusht-point-lewm-cpu.json"}) == ""
+
+
+def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reacher_data, reacher_ckpt):
+    """The check plays candidates in the simulator from the dataset's start state; the dataset's own
+    actions must land on its goal frame (a recorded float32 state restarts the arm within
+    millimetres of the recorded run), far nearer than random candidates, or its real costs are off."""
+    import re
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "plan_check.py"
+    run = subprocess.run([sys.executable, str(script), str(reacher_ckpt), "--data", str(reacher_data),
+                          "--pairs", "2", "--candidates", "3"], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    summary = run.stdout.split("reacher, 2 pairs x 5 candidates (medians):")[1]
+    data = float(re.search(r"data's actions: .*target distance ([0-9.]+)", summary).group(1))
+    rand = float(re.search(r"random candidates' target distance ([0-9.]+)", summary).group(1))
+    assert data < 0.02 and data < rand / 3

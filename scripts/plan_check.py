@@ -1,0 +1,104 @@
+"""Does the predictor rank candidate plans as the world does? For start–goal pairs of the protocol
+(same episode, 25 env steps apart), candidate action sequences are scored by the model and then
+played in the simulator from the start state:
+
+    python scripts/plan_check.py checkpoints/tworoom-point-lewm-cpu.json --data data/tworoom
+
+The candidates are the dataset's own actions, CEM's plan (the protocol's settings) and draws from
+CEM's first sampling distribution. Printed, as medians over the pairs: the rank correlation over
+the candidates of the predicted cost with the cost of the real final scan's latent and with the
+real final target's distance to the goal's (the scene's 3-D target, SPEC §7), and for the data's
+actions and the plan their predicted cost, real latent cost and target distance. A planner can only
+succeed where the predicted cost ranks candidates as the real outcome does.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.data.dataset import open_dataset, ranges_to_cloud
+from torchrl_pcjepa.data.windows import split_episodes
+from torchrl_pcjepa.models import load_world_model
+from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
+
+
+def play(env, start: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+    """The final scan and target after ``actions (T, A)`` from ``start``."""
+    env.scene.reset_to(start, goal)
+    for a in actions:
+        env.scene.step(a.astype(np.float32))
+    final = env.scene.get_state()
+    return env.cloud_of(final), env.target_of(final)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("--data", required=True, help="dataset folder of the model's scene")
+    ap.add_argument("--pairs", type=int, default=16, help="start-goal pairs from validation episodes")
+    ap.add_argument("--candidates", type=int, default=30, help="random candidates per pair")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    wm = load_world_model(args.ckpt)
+    ds = open_dataset(args.data)
+    ds.check_scene(wm.scene)
+    model = wm.model.eval()
+    env = make_env(wm.scene, seed=0)
+    offset, fs = 25, model.cfg.predictor.frameskip
+    horizon = offset // fs
+    train_cfg = wm.card["config"]["train"]
+    val = split_episodes(len(ds.meta.episodes), train_cfg["val_fraction"], train_cfg["seed"])[1]
+    bounds = ds.episode_bounds[torch.as_tensor(val, dtype=torch.int64)]
+    starts = [int(s) + t for s, n in bounds.tolist() for t in range(int(n) - offset)]
+    rng = np.random.default_rng(args.seed)
+    rows = np.asarray(starts)[rng.choice(len(starts), args.pairs, replace=False)]
+    mean, std = torch.as_tensor(wm.action_mean).float().repeat(fs), torch.as_tensor(wm.action_std).float().repeat(fs)
+    latent = LatentEnv(model, wm.action_mean, wm.action_std)
+    planner = LatentCEM(latent, CEMConfig(horizon=horizon), seed=args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    directions = ds.directions()
+    rho_latent, rho_target, rows_out = [], [], []
+    for row in rows:
+        row = int(row)
+        start, goal = ds.frames["state"][row].numpy(), ds.frames["state"][row + offset].numpy()
+        clouds = ranges_to_cloud(ds.frames["ranges"][[row, row + offset]], directions)
+        goal_target = env.target_of(goal)
+        with torch.no_grad():
+            z0, zg = model.encode(clouds)
+        td = latent.initial_state(z0[None], zg[None])
+        data = (ds.frames["action"][row:row + offset].reshape(horizon, -1) - mean) / std
+        plan = planner(td)["plan"][0]
+        rand = torch.randn(args.candidates, horizon, data.shape[-1], generator=gen)
+        plans = torch.cat([data[None], plan[None], rand])  # z-scored blocks (S, H, 5A)
+        predicted = planner.terminal_cost(td, plans[None])[0].numpy()
+        raw = latent.raw_actions(plans).reshape(len(plans), offset, -1).numpy()  # as the env gets them
+        finals = [play(env, start, goal, a) for a in raw]
+        with torch.no_grad():
+            z = model.encode(torch.stack([c for c, _ in finals]))
+        real = (z - zg).square().sum(-1).numpy()
+        dist = np.array([np.linalg.norm(t - goal_target) for _, t in finals])
+        rho_latent.append(spearmanr(predicted, real)[0])
+        rho_target.append(spearmanr(predicted, dist)[0])
+        rows_out.append((predicted[:2], real[:2], dist[:2], np.median(dist[2:])))
+        print(f"row {row}: rho(predicted, real latent cost) {rho_latent[-1]:.2f}, rho(predicted, target "
+              f"distance) {rho_target[-1]:.2f}; data / plan: predicted {predicted[0]:.2f} / {predicted[1]:.2f}, "
+              f"real {real[0]:.2f} / {real[1]:.2f}, target distance {dist[0]:.3f} / {dist[1]:.3f} "
+              f"(random candidates {np.median(dist[2:]):.3f})")
+    med = lambda i, j: float(np.median([r[i][j] for r in rows_out]))  # noqa: E731
+    print(f"\n{wm.scene}, {args.pairs} pairs x {args.candidates + 2} candidates (medians):")
+    print(f"  rank correlation over candidates, predicted cost vs real latent cost {np.median(rho_latent):.2f}, "
+          f"vs real target distance {np.median(rho_target):.2f}")
+    print(f"  data's actions: predicted {med(0, 0):.2f}, real latent cost {med(1, 0):.2f}, "
+          f"target distance {med(2, 0):.3f}")
+    print(f"  CEM plan:       predicted {med(0, 1):.2f}, real latent cost {med(1, 1):.2f}, "
+          f"target distance {med(2, 1):.3f}")
+    print(f"  random candidates' target distance {float(np.median([r[3] for r in rows_out])):.3f}")
+
+
+if __name__ == "__main__":
+    main()
