@@ -100,11 +100,21 @@ def test_bad_counts_are_refused_before_anything_is_created(tmp_path, capsys):
                           "--batch-size", "0"], "--batch-size"),
                         (["train", "--model", "point-lewm", "--data", "x", "--out", str(tmp_path / "r"),
                           "--max-steps", "-1"], "--max-steps"),
-                        (["eval", "--data", "x", "--policy", "random", "--episodes", "two"], "--episodes")):
+                        (["eval", "--data", "x", "--policy", "random", "--episodes", "two"], "--episodes"),
+                        (["collect", "pusht", "--episodes", "2", "--policy", "0.6", "--out", str(tmp_path / "d")],
+                         "expected KEY=VALUE")):
         with pytest.raises(SystemExit) as exit_:
             main(argv)
         assert exit_.value.code == 2 and named in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+    # a policy argument the scene's policy does not take is named, and nothing is created
+    assert main(["collect", "pusht", "--episodes", "2", "--policy", "noise_top=0.6", "--out", str(tmp_path / "d")]) == 2
+    assert "takes no argument 'noise_top'" in capsys.readouterr().err and not any(tmp_path.iterdir())
+    from torchrl_pcjepa.cli import build_parser
+
+    args = build_parser().parse_args(["collect", "pusht", "--episodes", "2", "--out", "d",
+                                      "--policy", "noise_max=0.6", "--policy", "commit=8"])
+    assert dict(args.policy) == {"noise_max": 0.6, "commit": 8}
 
 
 def test_eval_output_folders_do_not_collide(tmp_path, capsys, monkeypatch):
