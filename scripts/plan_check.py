@@ -7,9 +7,14 @@ played in the simulator from the start state:
 The candidates are the dataset's own actions, CEM's plan (the protocol's settings) and draws from
 CEM's first sampling distribution. Printed, as medians over the pairs: the rank correlation over
 the candidates of the predicted cost with the cost of the real final scan's latent and with the
-real final target's distance to the goal's (the scene's 3-D target, SPEC §7), and for the data's
-actions and the plan their predicted cost, real latent cost and target distance. A planner can only
-succeed where the predicted cost ranks candidates as the real outcome does.
+real final target's distance to the goal's (the scene's 3-D target, SPEC §7); for the data's
+actions and the plan their predicted cost, real latent cost and target distance; and the action
+sensitivity, the spread (interquartile range) of the predicted costs of the random candidates over
+that of their real latent costs. Both costs are squared distances in the same latent space, so a
+sensitivity far below 1 says the predictor moves the latent much less with the actions than the
+world does (it predicts from the frames and leaves the actions little say), far above 1 that it
+moves it more. A planner can only succeed where the predicted cost ranks candidates as the real
+outcome does.
 """
 
 from __future__ import annotations
@@ -62,7 +67,7 @@ def main() -> None:
     planner = LatentCEM(latent, CEMConfig(horizon=horizon), seed=args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     directions = ds.directions()
-    rho_latent, rho_target, rows_out = [], [], []
+    rho_latent, rho_target, rows_out, sensitivity = [], [], [], []
     for row in rows:
         row = int(row)
         start, goal = ds.frames["state"][row].numpy(), ds.frames["state"][row + offset].numpy()
@@ -84,6 +89,8 @@ def main() -> None:
         dist = np.array([np.linalg.norm(t - goal_target) for _, t in finals])
         rho_latent.append(spearmanr(predicted, real)[0])
         rho_target.append(spearmanr(predicted, dist)[0])
+        iqr = lambda x: np.subtract(*np.percentile(x[2:], [75, 25]))  # noqa: E731
+        sensitivity.append(iqr(predicted) / max(iqr(real), 1e-12))
         rows_out.append((predicted[:2], real[:2], dist[:2], np.median(dist[2:])))
         print(f"row {row}: rho(predicted, real latent cost) {rho_latent[-1]:.2f}, rho(predicted, target "
               f"distance) {rho_target[-1]:.2f}; data / plan: predicted {predicted[0]:.2f} / {predicted[1]:.2f}, "
@@ -98,6 +105,8 @@ def main() -> None:
     print(f"  CEM plan:       predicted {med(0, 1):.2f}, real latent cost {med(1, 1):.2f}, "
           f"target distance {med(2, 1):.3f}")
     print(f"  random candidates' target distance {float(np.median([r[3] for r in rows_out])):.3f}")
+    print(f"  action sensitivity (predicted over real cost spread of the random candidates) "
+          f"{np.median(sensitivity):.2f}")
 
 
 if __name__ == "__main__":
