@@ -33,9 +33,10 @@ case "$model:$scene" in
   point-lewm:reacher) episodes=1000 train="--steps-per-epoch 500 --epochs 8 --schedule-epochs 12 --windows-per-clip 8 --monitor-episodes 8 --seed 0"
     stages=("--lr 1e-4 --steps-per-epoch 500 --epochs 3 --schedule-epochs 6 --windows-per-clip 8 --monitor-episodes 8 --seed 1"
             "$predictor_stage --seed 1") ;;
-  # Push-T (the paper's 256 tokens): 800 steps of a 1,600-step schedule on clips of 4 windows,
-  # FPS from the first point, then the predictor stage from the last step's model.
-  point-lewm:pusht) episodes=1000 train="--steps-per-epoch 200 --epochs 8 --max-steps 800 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
+  # Push-T (the paper's 256 tokens): the whole 1,600-step schedule on clips of 4 windows, FPS from
+  # the first point, then the predictor stage from the last step's model (the measured 256-token
+  # model without "1600-steps" in its name is this run stopped at step 800, --max-steps 800).
+  point-lewm:pusht) episodes=1000 train="--steps-per-epoch 200 --epochs 8 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
     first_stage_from=model stages=("$predictor_stage --seed 0") ;;
   # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper; best.json by 16
   # (Two-Room) or 8 (Reacher) simulated episodes per epoch.

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from textwrap import fill
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +104,9 @@ def plot(results: list[dict], path: Path) -> None:
     for j, r in enumerate(results):
         ax.scatter([j - 0.18, j + 0.18], [PAPER_RANDOM[r["scene"]], PAPER[r["kind"]][r["scene"]]], marker="D", s=45,
                    color="tab:red", edgecolors="k", zorder=3, label="paper, Table 2 (same bar)" if j == 0 else None)
-    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}{_variant(r)}\n{r['seeds']} × {r['episodes']}"
+    # A long variant gets lines of its own, so that neighbouring labels do not run into each other.
+    ax.set_xticks(x, [f"{TITLES[r['scene']]}\n{KINDS[r['kind']]}\n{fill(_variant(r).strip(), 20)}\n"
+                      f"{r['seeds']} × {r['episodes']}".replace("\n\n", "\n")
                       for r in results])
     ax.set_ylim(0, 112)  # room for a bar's sd above 100 %
     ax.set_yticks(range(0, 101, 20))
