@@ -26,9 +26,10 @@ import torch
 from scipy.stats import spearmanr
 
 from torchrl_pcjepa import make_env
-from torchrl_pcjepa.data.dataset import open_dataset, ranges_to_cloud
+from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.data.windows import split_episodes
 from torchrl_pcjepa.models import load_world_model
+from torchrl_pcjepa.monitor import PlanningMonitor
 from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
 
 
@@ -58,25 +59,22 @@ def main() -> None:
     horizon = offset // fs
     train_cfg = wm.card["config"]["train"]
     val = split_episodes(len(ds.meta.episodes), train_cfg["val_fraction"], train_cfg["seed"])[1]
-    bounds = ds.episode_bounds[torch.as_tensor(val, dtype=torch.int64)]
-    starts = [int(s) + t for s, n in bounds.tolist() for t in range(int(n) - offset)]
-    rng = np.random.default_rng(args.seed)
-    rows = np.asarray(starts)[rng.choice(len(starts), args.pairs, replace=False)]
-    mean, std = torch.as_tensor(wm.action_mean).float().repeat(fs), torch.as_tensor(wm.action_std).float().repeat(fs)
+    # The training monitor's pairs: the protocol's offset, drawn from the validation episodes.
+    pairs = PlanningMonitor(ds, val, pairs=args.pairs, sim_episodes=0, offset=offset, seed=args.seed)
+    mean = torch.as_tensor(wm.action_mean).float().repeat(fs)
+    std = torch.as_tensor(wm.action_std).float().repeat(fs)
     latent = LatentEnv(model, wm.action_mean, wm.action_std)
     planner = LatentCEM(latent, CEMConfig(horizon=horizon), seed=args.seed)
     gen = torch.Generator().manual_seed(args.seed)
-    directions = ds.directions()
     rho_latent, rho_target, rows_out, sensitivity = [], [], [], []
-    for row in rows:
-        row = int(row)
-        start, goal = ds.frames["state"][row].numpy(), ds.frames["state"][row + offset].numpy()
-        clouds = ranges_to_cloud(ds.frames["ranges"][[row, row + offset]], directions)
+    for i, row in enumerate(pairs.rows):
+        start, goal = pairs.start_state[i], pairs.goal_state[i]
+        clouds = torch.stack([pairs.start_cloud[i], pairs.goal_cloud[i]])
         goal_target = env.target_of(goal)
         with torch.no_grad():
             z0, zg = model.encode(clouds)
         td = latent.initial_state(z0[None], zg[None])
-        data = (ds.frames["action"][row:row + offset].reshape(horizon, -1) - mean) / std
+        data = (pairs.raw_actions[i].reshape(horizon, -1) - mean) / std
         plan = planner(td)["plan"][0]
         rand = torch.randn(args.candidates, horizon, data.shape[-1], generator=gen)
         plans = torch.cat([data[None], plan[None], rand])  # z-scored blocks (S, H, 5A)
@@ -96,7 +94,7 @@ def main() -> None:
               f"distance) {rho_target[-1]:.2f}; data / plan: predicted {predicted[0]:.2f} / {predicted[1]:.2f}, "
               f"real {real[0]:.2f} / {real[1]:.2f}, target distance {dist[0]:.3f} / {dist[1]:.3f} "
               f"(random candidates {np.median(dist[2:]):.3f})")
-    med = lambda i, j: float(np.median([r[i][j] for r in rows_out]))  # noqa: E731
+    med = lambda what, which: float(np.median([r[what][which] for r in rows_out]))  # noqa: E731
     print(f"\n{wm.scene}, {args.pairs} pairs x {args.candidates + 2} candidates (medians):")
     print(f"  rank correlation over candidates, predicted cost vs real latent cost {np.median(rho_latent):.2f}, "
           f"vs real target distance {np.median(rho_target):.2f}")
