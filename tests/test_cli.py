@@ -223,3 +223,19 @@ def test_every_option_of_every_command_says_what_it_does():
     silent = [f"{name} {act.option_strings or act.dest}" for name, p in sub.choices.items() for act in p._actions
               if not act.help and not isinstance(act, argparse._HelpAction)]
     assert silent == []
+
+
+def test_train_tokens_sets_the_point_encoders_fps_centres(tmp_path, monkeypatch):
+    import pytest
+
+    import torchrl_pcjepa.train
+    from torchrl_pcjepa.data.collect import collect
+
+    data = collect("reacher", 1, tmp_path / "d", max_steps=30, progress=False)
+    seen = {}
+    monkeypatch.setattr(torchrl_pcjepa.train, "train", lambda cfg, *a, **k: seen.setdefault("cfg", cfg) and {})
+    argv = ["train", "--model", "point-lewm", "--data", str(data.folder), "--out", str(tmp_path / "r")]
+    assert main(argv) == 0 and seen.pop("cfg").encoder.tokens == 64  # the CPU preset's, for Reacher
+    assert main([*argv, "--tokens", "256"]) == 0 and seen.pop("cfg").encoder.tokens == 256
+    with pytest.raises(SystemExit, match="--tokens applies to the point models"):
+        main([*argv[:2], "vox-wm", *argv[3:], "--tokens", "256"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -80,7 +81,7 @@ def _cmd_train(args) -> None:
     meta = open_dataset(args.data).meta
     if args.model in TOKEN_KINDS:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
-                           ("--frozen-encoder", "frozen_encoder")):
+                           ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -89,6 +90,8 @@ def _cmd_train(args) -> None:
         raise SystemExit("--backbone applies to --model frozen-wm")
     else:
         cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
+        if args.tokens is not None:
+            cfg.encoder = dataclasses.replace(cfg.encoder, tokens=args.tokens)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start", "windows_per_clip", "frozen_encoder"):
         if getattr(args, name) is not None:
@@ -333,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--windows-per-clip", dest="windows_per_clip", type=COUNT,
                    help="point models: cut this many overlapping windows from each sampled clip, so a "
                    "batch encodes fewer clouds (None: the preset's, 1: independent windows)")
+    t.add_argument("--tokens", type=COUNT, default=None,
+                   help="point models: FPS centres per cloud (None: the preset's; the paper's are in docs/models.md)")
     t.add_argument("--frozen-encoder", dest="frozen_encoder", action="store_const", const=True, default=None,
                    help="point models: train only the predictor, on latents of the --init-from model's frozen "
                    "encoder, cached once under OUT/latents (a step costs milliseconds, not seconds)")
