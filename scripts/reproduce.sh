@@ -20,11 +20,12 @@ predictor_stage="--frozen-encoder --batch-size 256 --lr 5e-4 --epochs 4 --steps-
 # run's $first_stage_from.json.
 stages=() first_stage_from=best
 case "$model:$scene" in
-  # Two-Room: FPS from the first point, as the paper; 800 steps of a 1,600-step schedule (the
-  # learning rate at half its peak), then the predictor stage from the last step's model
-  # (16 simulated episodes cannot rank steps 600 and 800: both read 5 of 16).
-  point-lewm:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 800 --fps-start first --monitor-episodes 16 --seed 0"
-    first_stage_from=model stages=("$predictor_stage --seed 0") ;;
+  # Two-Room: the paper's 256 tokens and FPS from the first point, clips of 4 windows; 800 steps
+  # of a 1,600-step schedule (the learning rate at half its peak), then the predictor stage from
+  # the last step's model (the 128-token model before it tied steps 600 and 800 on 16 simulated
+  # episodes, so none are run: the last step is taken).
+  point-lewm:tworoom) episodes=2000 train="--tokens 256 --steps-per-epoch 200 --epochs 8 --max-steps 800 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
+    first_stage_from=model stages=("$predictor_stage --tokens 256 --seed 0") ;;
   point-lewm:cube) episodes=400 train="--epochs 3 --schedule-epochs 12 --monitor-episodes 8 --seed 0"
     stages=("$predictor_stage --seed 0") ;;
   # Reacher: 4,000 steps on clips of 8 windows (a third of a step's encoder work), the schedule
