@@ -233,7 +233,12 @@ def test_train_tokens_sets_the_point_encoders_fps_centres(tmp_path, monkeypatch)
 
     data = collect("reacher", 1, tmp_path / "d", max_steps=30, progress=False)
     seen = {}
-    monkeypatch.setattr(torchrl_pcjepa.train, "train", lambda cfg, *a, **k: seen.setdefault("cfg", cfg) and {})
+
+    def record(cfg, *args, **kwargs):  # stands in for training: only the configuration is checked
+        seen["cfg"] = cfg
+        return {}
+
+    monkeypatch.setattr(torchrl_pcjepa.train, "train", record)
     argv = ["train", "--model", "point-lewm", "--data", str(data.folder), "--out", str(tmp_path / "r")]
     assert main(argv) == 0 and seen.pop("cfg").encoder.tokens == 64  # the CPU preset's, for Reacher
     assert main([*argv, "--tokens", "256"]) == 0 and seen.pop("cfg").encoder.tokens == 256
