@@ -390,3 +390,23 @@ def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reach
     data = float(re.search(r"data's actions: .*target distance ([0-9.]+)", summary).group(1))
     rand = float(re.search(r"random candidates' target distance ([0-9.]+)", summary).group(1))
     assert data < 0.02 and data < rand / 3
+
+
+def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path):
+    """A noise-free Two-Room expert walks straight at its waypoint, so 25 steps' displacement gives
+    their actions whole but where it turns at the door (most windows of the long episodes that hold
+    25 steps); the benchmark's noisy expert (std 2.0) leaves nearly all of them unknown. The
+    script's number is the decoder's error on z-scored actions, as the training log reports it."""
+    import re
+
+    from torchrl_pcjepa.data.collect import collect
+
+    collect("tworoom", 100, tmp_path / "clean", workers=1, progress=False, policy_kwargs={"action_noise": 0.0})
+    collect("tworoom", 30, tmp_path / "noisy", workers=1, progress=False)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "action_info.py"
+    run = subprocess.run([sys.executable, str(script), str(tmp_path / "clean"), str(tmp_path / "noisy"),
+                          "--mlp-steps", "200"], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    clean, noisy = (float(x) for x in re.findall(r"tworoom +position change +([0-9.]+)", run.stdout))
+    assert clean < 0.5 and noisy > 0.8, run.stdout
