@@ -39,10 +39,13 @@ case "$model:$scene" in
   # model without "1600-steps" in its name is this run stopped at step 800, --max-steps 800).
   point-lewm:pusht) episodes=1000 train="--steps-per-epoch 200 --epochs 8 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
     first_stage_from=model stages=("$predictor_stage --seed 0") ;;
-  # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper; best.json by 16
-  # (Two-Room) or 8 (Reacher) simulated episodes per epoch.
-  point-delta-jepa:tworoom) episodes=2000 train="--steps-per-epoch 200 --epochs 8 --max-steps 1000 --windows-per-clip 4 --monitor-episodes 16 --seed 0"
-    stages=("$predictor_stage --seed 0") ;;
+  # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper. Two-Room: the
+  # Point-LeWM recipe (the paper's 256 tokens, 800 steps of a 1,600-step schedule on clips of 4
+  # windows, then the predictor stage from the last step's model). The 128-token model before it
+  # (measured/tworoom-point-delta-jepa-cpu-128-tokens) took 1,000 steps, best.json by 16 simulated
+  # episodes per epoch. Reacher: best.json by 8 simulated episodes per epoch.
+  point-delta-jepa:tworoom) episodes=2000 train="--tokens 256 --steps-per-epoch 200 --epochs 8 --max-steps 800 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
+    first_stage_from=model stages=("$predictor_stage --tokens 256 --seed 0") ;;
   point-delta-jepa:reacher) episodes=1000 train="--steps-per-epoch 400 --epochs 4 --schedule-epochs 8 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
