@@ -25,8 +25,9 @@ from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.data.windows import split_episodes
 
 SPAN = 25  # env steps between the two frames the decoder compares (5 blocks of frameskip 5)
-# The state's leading entries that are positions (the rest, where present, are velocities).
-POSITIONS = {"tworoom": 2, "reacher": 2, "pusht": 5}
+# The state's leading entries that are positions (the rest, where present, are velocities): Push-T's
+# agent and block xy and block angle, Cube's qpos (SPEC §1).
+POSITIONS = {"tworoom": 2, "reacher": 2, "pusht": 5, "cube": 21}
 
 
 def windows(folder: str, stride: int) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, str]:
@@ -43,7 +44,7 @@ def windows(folder: str, stride: int) -> tuple[dict[str, np.ndarray], np.ndarray
     t, ep = np.concatenate(starts), np.concatenate(episodes)
     if len(t) == 0:
         raise SystemExit(f"{folder}: no episode is longer than {SPAN} steps")
-    p = POSITIONS.get(ds.scene, state.shape[1])
+    p = POSITIONS[ds.scene]
     a, b = state[t], state[t + SPAN]
     views = {"position change": b[:, :p] - a[:, :p],
              "positions, both ends": np.concatenate([a[:, :p], b[:, :p]], 1),
