@@ -9,11 +9,12 @@ import torch
 
 import numpy as np
 
-from conftest import tiny_config
+from conftest import condition, tiny_config
 from torchrl_pcjepa.data.collect import collect
 from torchrl_pcjepa.data.dataset import ranges_to_cloud
 from torchrl_pcjepa.data.windows import WindowSampler, aligned_rows
-from torchrl_pcjepa.models import load_world_model
+from torchrl_pcjepa.models import PointJEPA, load_world_model
+from torchrl_pcjepa.monitor import PlanningMonitor
 from torchrl_pcjepa.train import train, warmup_cosine
 
 
@@ -42,7 +43,7 @@ def test_training_logs_checkpoints_and_reloads(reacher_ds, tmp_path):
     assert [r["step"] for r in log] == [3, 6] and row == log[-1]
     for key in ("val_pred", "latent_std_mean", "sigreg", "effective_rank", "train_pred"):
         assert key in row
-    for key in ("open_loop_error", "data_cost", "plan_cost", "plan_below_data", "success"):
+    for key in ("open_loop_error", "data_cost", "plan_cost", "plan_below_data", "action_spread", "success"):
         assert key in row and np.isfinite(row[key])
     wm = load_world_model(tmp_path / "run" / "model.json")
     assert wm.scene == "reacher" and wm.card["step"] == 6
@@ -50,6 +51,18 @@ def test_training_logs_checkpoints_and_reloads(reacher_ds, tmp_path):
     best = load_world_model(tmp_path / "run" / "best.json").card
     chosen = max(log, key=lambda r: (r["success"], -r["open_loop_error"]))
     assert best["step"] == chosen["step"] and best["planning"]["success"] == chosen["success"]
+
+
+def test_action_spread_reads_zero_for_a_predictor_that_ignores_the_actions(reacher_ds):
+    # A model can reach low losses while its predictor leaves the actions no say (a shrunken
+    # Point-Delta-JEPA did); then CEM has nothing to choose between, and the monitor must say so.
+    monitor = PlanningMonitor(reacher_ds, [0, 1], pairs=3, sim_episodes=0, iterations=1)
+    mean, std = torch.zeros(2), torch.ones(2)
+    jepa = PointJEPA(tiny_config("reacher")).eval()  # zero-initialised AdaLN: actions change nothing
+    assert monitor(jepa, mean, std)["action_spread"] == 0.0
+    row = monitor(condition(jepa), mean, std)
+    assert row["action_spread"] > 1e-3
+    assert monitor(jepa, mean, std)["action_spread"] == row["action_spread"]  # the same draws each call
 
 
 def test_resume_continues_exactly_where_the_checkpoint_left(reacher_ds, tmp_path):

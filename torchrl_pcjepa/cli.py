@@ -105,7 +105,8 @@ def _cmd_train(args) -> None:
 def train_summary(row: dict, out: Path, monitor_episodes: int) -> str:
     """The line a finished training run prints: its last signals and where its models are, with the
     rule that chose ``best.json`` (no simulated episodes: the open-loop error alone)."""
-    signals = ", ".join(f"{k} {row[k]:.3g}" for k in ("val_pred", "open_loop_error", "success") if k in row)
+    shown = ("val_pred", "open_loop_error", "action_spread", "success")
+    signals = ", ".join(f"{k} {row[k]:.3g}" for k in shown if k in row)
     rule = ("simulated planning success, then open-loop error" if monitor_episodes
             else "open-loop error on the validation pairs")
     return (f"trained to step {row.get('step', '?')}" + (f" ({signals})" if signals else "") +

@@ -11,6 +11,11 @@ reports for a model:
 - ``data_cost`` and ``plan_cost``: the terminal cost of the dataset's actions and of the CEM plan
   (medians over the pairs); a plan far cheaper than the actions that really reach the goal means
   the planner exploits the predictor's errors;
+- ``action_spread``: the interquartile range of the predicted terminal costs of draws from CEM's
+  first sampling distribution, relative to the start's cost (median over the pairs). Near 0 the
+  predictor leaves the actions no say and CEM has nothing to choose between, however low the
+  losses read: a Reacher Point-Delta-JEPA whose latents shrank read 0.005 where the shipped
+  Two-Room and Reacher models read 0.82–4.2. It needs no simulator;
 - ``success``: the protocol's episode (CEM, 50 env steps) in the simulator on the first pairs.
 
 Examples:
@@ -39,18 +44,19 @@ class PlanningMonitor:
         sim_episodes: how many of them also run as protocol episodes in the simulator (0: none).
         offset: env steps from start to goal (the protocol's 25).
         iterations: CEM iterations per solve (the protocol's 30).
+        draws: action sequences per pair that measure ``action_spread``.
         seed: draws the pairs and seeds the planner.
     """
 
     def __init__(self, dataset: Dataset, episodes, pairs: int = 16, sim_episodes: int = 8,
-                 offset: int = 25, iterations: int = 30, seed: int = 0) -> None:
+                 offset: int = 25, iterations: int = 30, draws: int = 32, seed: int = 0) -> None:
         bounds = dataset.episode_bounds[torch.as_tensor(episodes, dtype=torch.int64)]
         starts = [int(s) + t for s, n in bounds.tolist() for t in range(int(n) - offset)]
         if not starts:
             raise ValueError(f"no validation episode is longer than the goal offset of {offset} steps")
         rng = np.random.default_rng(seed)
         self.rows = np.asarray(starts)[rng.choice(len(starts), pairs, replace=len(starts) < pairs)]
-        self.offset, self.iterations, self.seed = offset, iterations, seed
+        self.offset, self.iterations, self.draws, self.seed = offset, iterations, draws, seed
         self.sim_episodes = min(sim_episodes, pairs)
         frames = dataset.frames
         directions = dataset.directions()
@@ -82,9 +88,14 @@ class PlanningMonitor:
         td = latent.initial_state(z0, zg)
         plan = planner(td)["plan"]
         plan_cost = planner.terminal_cost(td, plan[:, None]).squeeze(1)
+        # The same draws at every evaluation, so that epochs differ by the model alone.
+        gen = torch.Generator().manual_seed(self.seed)
+        draws = torch.randn(p, self.draws, *blocks.shape[1:], generator=gen)
+        q1, q3 = torch.quantile(planner.terminal_cost(td, draws), torch.tensor([0.25, 0.75]), dim=1)
         out = {"open_loop_error": float((data_cost / start_cost).median()),
                "data_cost": float(data_cost.median()), "plan_cost": float(plan_cost.median()),
-               "plan_below_data": float((plan_cost < data_cost).float().mean())}
+               "plan_below_data": float((plan_cost < data_cost).float().mean()),
+               "action_spread": float(((q3 - q1) / start_cost).median())}
         if self.sim_episodes:
             out["success"] = self._success(model, action_mean, action_std)
         return out

@@ -349,7 +349,7 @@ def _gather(obj, world: int) -> list:
 
 
 def _planning(row: dict) -> dict:
-    keys = ("success", "open_loop_error", "data_cost", "plan_cost", "plan_below_data", "val_pred")
+    keys = ("success", "open_loop_error", "data_cost", "plan_cost", "plan_below_data", "action_spread", "val_pred")
     return {k: row[k] for k in keys if k in row}
 
 
