@@ -90,8 +90,9 @@ class PlanningMonitor:
         plan_cost = planner.terminal_cost(td, plan[:, None]).squeeze(1)
         # The same draws at every evaluation, so that epochs differ by the model alone.
         gen = torch.Generator().manual_seed(self.seed)
-        draws = torch.randn(p, self.draws, *blocks.shape[1:], generator=gen)
-        q1, q3 = torch.quantile(planner.terminal_cost(td, draws), torch.tensor([0.25, 0.75]), dim=1)
+        draws = torch.randn(p, self.draws, *blocks.shape[1:], generator=gen).to(plan.device)
+        costs = planner.terminal_cost(td, draws)
+        q1, q3 = torch.quantile(costs, torch.tensor([0.25, 0.75], device=costs.device), dim=1)
         out = {"open_loop_error": float((data_cost / start_cost).median()),
                "data_cost": float(data_cost.median()), "plan_cost": float(plan_cost.median()),
                "plan_below_data": float((plan_cost < data_cost).float().mean()),
