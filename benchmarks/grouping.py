@@ -21,7 +21,7 @@ from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models.grouping import (ball_query, farthest_point_sample, group, pack_valid,
                                             reference_ball_query, reference_fps)
 
-CONFIGS = [("pusht", 256, 0.18), ("cube", 512, 0.03)]  # scene, centres, ball radius (m); SPEC §3
+CONFIGS = [("pusht", 256, 0.18), ("cube", 512, 0.03)]  # scene, centres, ball radius (m); docs/models.md
 BATCHES = (1, 32)
 
 

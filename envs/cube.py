@@ -1,10 +1,11 @@
 """Cube: OGBench's cube-single scene (UR5e + Robotiq 2F-85 and one 4 cm cube), stepped by ogbench itself.
 
-The dynamics are ogbench's own ``CubeEnv.step`` (relative end-effector control: xyz ±0.05 m, yaw ±0.3 rad,
-gripper; 25 physics substeps of 0.002 s per 0.05 s control step, SPEC §1). The sensor casts into the same
-compiled ``MjModel`` through a second ``MjData``, so posing a goal or a recorded state never touches the
-physics. The translucent goal marker (alpha 0.2) and arena walls (alpha 0.1) are invisible to the sensor.
-Actions are clipped to [-1, 1]; a state the scene cannot be in, or one MuJoCo cannot simulate, is refused.
+The dynamics are ogbench's own ``CubeEnv.step`` (relative end-effector control: xyz ±0.05 m, yaw
+±0.3 rad, gripper; 25 physics substeps of 0.002 s per 0.05 s control step, docs/scenes.md). The
+sensor casts into the same compiled ``MjModel`` through a second ``MjData``, so posing a goal or a
+recorded state never touches the physics. The translucent goal marker (alpha 0.2) and arena walls
+(alpha 0.1) are invisible to the sensor. Actions are clipped to [-1, 1]; a state the scene cannot be
+in, or one MuJoCo cannot simulate, is refused.
 """
 
 from __future__ import annotations

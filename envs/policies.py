@@ -1,4 +1,4 @@
-"""Data-collection policies, one per scene (SPEC §1 "data policy"), numpy only.
+"""Data-collection policies, one per scene (docs/datasets.md), numpy only.
 
 Every policy has the same two-call interface: ``reset(scene, rng)`` right after
 ``scene.reset_to(start, goal)``, then ``act(scene, rng)`` once per env step for the scene's current state.
@@ -71,7 +71,7 @@ class TwoRoomExpert(DataPolicy):
     waypoint is the door centre (112, 49) while the agent is on the other side of the wall from the goal
     and farther than ``door_tol`` px from the door centre, the goal otherwise (the image benchmark's
     expert, whose own action repeat never fires because it does not keep its last action; here the
-    repeat works as SPEC §1 states).
+    repeat works as docs/datasets.md states).
     """
 
     name = "tworoom"
@@ -450,7 +450,7 @@ class PushTExpert(DataPolicy):
 # Reacher
 # ------------------------------------------------------------------------------------------------------
 class ReacherRandom(DataPolicy):
-    """Uniform random actions in [-1, 1]^2 (SPEC §1: the Reacher data are random)."""
+    """Uniform random actions in [-1, 1]^2 (docs/datasets.md: the Reacher data are random)."""
 
     name = "reacher"
 

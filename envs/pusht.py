@@ -1,6 +1,6 @@
 """Push-T: a kinematic pusher shoves a T-shaped block on a 512 px table (pymunk dynamics).
 
-The dynamics reproduce the image benchmark substep for substep (SPEC §1): a fresh pymunk space is
+The dynamics reproduce the image benchmark substep for substep (docs/scenes.md): a fresh pymunk space is
 built on every ``set_state`` so that no contact or solver cache of an earlier trajectory leaks into
 the next one, and stepped once after the state is written, as the benchmark restores a state. A
 light MuJoCo scene mirrors the table, its walls, the T and the pusher as geometry (mocap bodies,

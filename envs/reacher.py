@@ -1,4 +1,4 @@
-"""Reacher3D: the dm_control reacher arm as a standalone MuJoCo scene (SPEC §1).
+"""Reacher3D: the dm_control reacher arm as a standalone MuJoCo scene (docs/scenes.md).
 
 The physics is dm_control's reacher exactly: the same inertia capsules, joint damping 0.01, motor
 gear 0.05, Euler at 0.02 s, contacts off, wrist limited to ±160°; one env step repeats the action for

@@ -136,7 +136,7 @@ class Scene(abc.ABC):
     """One benchmark scene: dynamics, success rule, 3-D target and sensor geometry.
 
     Subclasses set the class attributes and implement the abstract methods. States are float64
-    vectors of length ``state_dim`` in the layouts of SPEC §1; ``goal_state`` has the same layout.
+    vectors of length ``state_dim`` in the layouts of docs/scenes.md; ``goal_state`` has the same layout.
 
     Input rules, the same in every scene: ``step`` clips the action to [-1, 1] (``clip_action``), so
     the benchmark's dynamics hold for in-range actions bit for bit and an out-of-range action acts
@@ -202,7 +202,7 @@ class Scene(abc.ABC):
         """The 3-D target of ``state`` in the world frame: ``(points (k, 3), directions (m, 3))``.
 
         Points are transformed into the sensor frame with translation, directions (headings) by the
-        rotation only; concatenated they make the ``target_dim``-vector of SPEC §7.
+        rotation only; concatenated they make the ``target_dim``-vector of docs/goals.md.
         """
 
     # -- helpers shared by all scenes ------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Two-Room: a point agent in a 224 px arena split by a wall with one door (pure numpy dynamics).
 
-The dynamics reproduce the image benchmark step for step (float32, SPEC §1). A light MuJoCo scene
+The dynamics reproduce the image benchmark step for step (float32, docs/scenes.md). A light MuJoCo scene
 mirrors the agent as a mocap cylinder so that a range sensor has something to see; it never steps.
 Actions are clipped to [-1, 1]; a start outside the arena or inside the wall is refused.
 """

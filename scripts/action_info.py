@@ -1,6 +1,6 @@
 """How much of its target can Point-Delta-JEPA's action decoder recover, at best? The decoder sees
 one latent difference Δ = z_{t+25} − z_t and reconstructs the 25 z-scored actions between the two
-frames (SPEC §5). No encoder can put more into Δ than the scene's state holds, so a regressor fitted
+frames (docs/models.md). No encoder can put more into Δ than the scene's state holds, so a regressor fitted
 on the true states bounds what the action term can pay for keeping latents apart:
 
     python scripts/action_info.py data/reacher data/tworoom
@@ -26,7 +26,7 @@ from torchrl_pcjepa.data.windows import split_episodes
 
 SPAN = 25  # env steps between the two frames the decoder compares (5 blocks of frameskip 5)
 # The state's leading entries that are positions (the rest, where present, are velocities): Push-T's
-# agent and block xy and block angle, Cube's qpos (SPEC §1).
+# agent and block xy and block angle, Cube's qpos (docs/scenes.md).
 POSITIONS = {"tworoom": 2, "reacher": 2, "pusht": 5, "cube": 21}
 
 

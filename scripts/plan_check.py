@@ -7,8 +7,10 @@ played in the simulator from the start state:
 The candidates are the dataset's own actions, CEM's plan (the protocol's settings) and draws from
 CEM's first sampling distribution. Printed, as medians over the pairs: the rank correlation over
 the candidates of the predicted cost with the cost of the real final scan's latent and with the
-real final target's distance to the goal's (the scene's 3-D target, SPEC §7); for the data's
-actions and the plan their predicted cost, real latent cost and target distance; and the action
+real final target's distance to the goal's (the scene's 3-D target, docs/goals.md); for the data's
+actions and the plan their predicted cost, real latent cost and target distance; the random
+candidates' real target distance and latent cost; the start's latent cost, the scale a predictor's
+error must stay under for the cost to tell the goal from the start; and the action
 sensitivity, the spread (interquartile range) of the predicted costs of the random candidates over
 that of their real latent costs. Both costs are squared distances in the same latent space, so a
 sensitivity far below 1 says the predictor moves the latent much less with the actions than the
@@ -73,6 +75,7 @@ def main() -> None:
         goal_target = env.target_of(goal)
         with torch.no_grad():
             z0, zg = model.encode(clouds)
+        start_cost = float((z0 - zg).square().sum())
         td = latent.initial_state(z0[None], zg[None])
         data = (pairs.raw_actions[i].reshape(horizon, -1) - mean) / std
         plan = planner(td)["plan"][0]
@@ -89,7 +92,8 @@ def main() -> None:
         rho_target.append(spearmanr(predicted, dist)[0])
         iqr = lambda x: np.subtract(*np.percentile(x[2:], [75, 25]))  # noqa: E731
         sensitivity.append(iqr(predicted) / max(iqr(real), 1e-12))
-        rows_out.append((predicted[:2], real[:2], dist[:2], np.median(dist[2:])))
+        rows_out.append((predicted[:2], real[:2], dist[:2], np.median(dist[2:]), start_cost,
+                         np.median(real[2:])))
         print(f"row {row}: rho(predicted, real latent cost) {rho_latent[-1]:.2f}, rho(predicted, target "
               f"distance) {rho_target[-1]:.2f}; data / plan: predicted {predicted[0]:.2f} / {predicted[1]:.2f}, "
               f"real {real[0]:.2f} / {real[1]:.2f}, target distance {dist[0]:.3f} / {dist[1]:.3f} "
@@ -98,11 +102,14 @@ def main() -> None:
     print(f"\n{wm.scene}, {args.pairs} pairs x {args.candidates + 2} candidates (medians):")
     print(f"  rank correlation over candidates, predicted cost vs real latent cost {np.median(rho_latent):.2f}, "
           f"vs real target distance {np.median(rho_target):.2f}")
-    print(f"  data's actions: predicted {med(0, 0):.2f}, real latent cost {med(1, 0):.2f}, "
+    print(f"  data's actions: predicted {med(0, 0):.2f}, real latent cost {med(1, 0):.3g}, "
           f"target distance {med(2, 0):.3f}")
-    print(f"  CEM plan:       predicted {med(0, 1):.2f}, real latent cost {med(1, 1):.2f}, "
+    print(f"  CEM plan:       predicted {med(0, 1):.2f}, real latent cost {med(1, 1):.3g}, "
           f"target distance {med(2, 1):.3f}")
-    print(f"  random candidates' target distance {float(np.median([r[3] for r in rows_out])):.3f}")
+    print(f"  random candidates' target distance {float(np.median([r[3] for r in rows_out])):.3f}, "
+          f"real latent cost {float(np.median([r[5] for r in rows_out])):.3g}")
+    # The scale a predictor's error must stay under: how far the goal's latent is from the start's.
+    print(f"  start's latent cost {float(np.median([r[4] for r in rows_out])):.3g}")
     print(f"  action sensitivity (predicted over real cost spread of the random candidates) "
           f"{np.median(sensitivity):.2f}")
 

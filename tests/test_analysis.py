@@ -378,7 +378,8 @@ def test_results_plot_labels_tell_two_cards_of_one_scene_and_model_apart():
 def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reacher_data, reacher_ckpt):
     """The check plays candidates in the simulator from the dataset's start state; the dataset's own
     actions must land on its goal frame (a recorded float32 state restarts the arm within
-    millimetres of the recorded run), far nearer than random candidates, or its real costs are off."""
+    millimetres of the recorded run), far nearer than random candidates, or its real costs are off;
+    the start's latent cost it prints is the scale those costs are read against."""
     import re
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "plan_check.py"
@@ -390,6 +391,10 @@ def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reach
     data = float(re.search(r"data's actions: .*target distance ([0-9.]+)", summary).group(1))
     rand = float(re.search(r"random candidates' target distance ([0-9.]+)", summary).group(1))
     assert data < 0.02 and data < rand / 3
+    # The data's actions end on the goal's scan, so their real latent cost is far under the start's.
+    data_cost = float(re.search(r"data's actions: .*real latent cost ([0-9.e+-]+)", summary).group(1))
+    start_cost = float(re.search(r"start's latent cost ([0-9.e+-]+)", summary).group(1))
+    assert data_cost < start_cost / 3
 
 
 def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path):

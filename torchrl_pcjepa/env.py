@@ -20,7 +20,7 @@ class PointCloudEnv(EnvBase):
     """A scene whose observation is a raycast point cloud.
 
     Keys: ``point_cloud`` (N, 3) float32 in the sensor frame (misses at -1), the privileged ``state``
-    (float64, SPEC §1 layout), the scene's 3-D ``target`` (sensor frame), the episode goal as
+    (float64, docs/scenes.md layout), the scene's 3-D ``target`` (sensor frame), the episode goal as
     ``goal_state``, ``goal_target`` and ``goal_point_cloud`` (the scan of the goal configuration), and
     ``reward`` (1 on success), ``done``, ``terminated`` (= success), ``truncated`` (step cap).
 
@@ -95,7 +95,7 @@ class PointCloudEnv(EnvBase):
 
     # -- observation ------------------------------------------------------------------------------
     def target_of(self, state: np.ndarray) -> np.ndarray:
-        """The scene's 3-D target of ``state`` in the sensor frame (SPEC §7)."""
+        """The scene's 3-D target of ``state`` in the sensor frame (docs/goals.md)."""
         points, directions = self.scene.target_world(state)
         parts = [self.sensor.world_to_sensor(points).reshape(-1),
                  (np.asarray(directions) @ self.sensor.rotation).reshape(-1)]

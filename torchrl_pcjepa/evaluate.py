@@ -1,4 +1,4 @@
-"""The paper's evaluation protocol (SPEC §8): success on fixed start–goal pairs drawn from a dataset.
+"""The paper's evaluation protocol (docs/planning.md): success on fixed start–goal pairs of a dataset.
 
 Per seed, start rows are drawn once from the dataset among frames whose episode continues 25 env
 steps further; the goal is that later frame (its state for the success rule, its cloud encoded as the
@@ -59,7 +59,7 @@ GOALS = ("cloud", "target")
 
 @dataclass
 class EvalConfig:
-    """SPEC §8 defaults: the paper's ten seeds, 50 episodes each, clean scans.
+    """The protocol's defaults (docs/planning.md): the paper's ten seeds, 50 episodes each, clean scans.
 
     ``noise`` (range noise as a fraction of the frame's extent, paper 0.0025 and 0.005) and
     ``dropout`` (the share of returns turned into misses, paper 0.25 and 0.5) degrade the observed

@@ -1,7 +1,7 @@
 """The simulated range sensor: a fixed pinhole grid of rays cast into a MuJoCo scene.
 
 A frame is always a ``(H·W, 3)`` float32 array in the sensor frame (x forward, y left, z up); rays that
-return nothing inside ``max_range`` take the sentinel ``-1`` in all three coordinates (SPEC §2).
+return nothing inside ``max_range`` take the sentinel ``-1`` in all three coordinates (docs/scenes.md).
 
 Speed comes from what the sensor knows about its scene, never from approximation: the sensor does not
 move, so the static geometry is cast once and cached; each frame then recasts only the rays whose
@@ -73,7 +73,7 @@ class RangeSensor:
 
     Args:
         model: the scene's geometry model.
-        mount: eye/look-at/fovy, or a camera name of ``model`` (SPEC §2), and the max range.
+        mount: eye/look-at/fovy, or a camera name of ``model`` (docs/scenes.md), and the max range.
         width, height: the ray grid (1…2048 each).
         geomgroup: geom groups the sensor sees (default 0–2, the groups a camera renders).
         min_alpha: geoms more transparent than this are invisible (goal markers, glass walls).

@@ -1,4 +1,4 @@
-"""Offline training of the world models on a dataset folder (SPEC §5, §6).
+"""Offline training of the world models on a dataset folder (docs/models.md).
 
 Point-LeWM and Point-Delta-JEPA train end to end on windows of clouds; with
 ``TrainConfig.frozen_encoder`` a second stage trains only their predictor, on the cached latents of

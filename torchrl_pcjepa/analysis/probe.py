@@ -73,7 +73,7 @@ def _cube_effector(state: np.ndarray) -> np.ndarray:
     return np.stack([scene.pose(s).site(EFFECTOR_SITE).xpos.copy() for s in state])
 
 
-# SPEC §1 state layouts: Two-Room agent xy (px); Push-T agent xy, block xy, block angle, agent
+# State layouts (docs/scenes.md): Two-Room agent xy (px); Push-T agent xy, block xy, block angle, agent
 # velocity (px, rad, px/s); Reacher qpos, qvel, with the elbow and fingertip as its target (sensor
 # frame, m); Cube qpos (arm 0:6, gripper 6:14, cube 14:21 with a wxyz quaternion), qvel (arm 0:6).
 # Probed together, a pooled R² is dominated by the values that vary most: the UR5e's last joint turns

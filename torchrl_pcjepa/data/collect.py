@@ -26,7 +26,7 @@ __all__ = ["EpisodeProtocol", "PROTOCOLS", "collect", "run_episode"]
 
 @dataclass(frozen=True)
 class EpisodeProtocol:
-    """How the benchmark's datasets were recorded for a scene (SPEC §1)."""
+    """How the benchmark's datasets were recorded for a scene (docs/datasets.md)."""
 
     max_steps: int
     stop_on_success: bool

@@ -1,9 +1,10 @@
 """World-model configuration as data: the paper's sizes, a CPU preset, and per-scene geometry.
 
-Per-scene values (workspace affine, ball radius, token count) come from :data:`SCENE_GEOMETRY`, never
-from branches in model code. ``preset("paper", scene, model)`` reproduces SPEC §3–5 exactly;
-``preset("cpu", ...)`` shrinks widths, depth and token count so that a useful model trains on two CPU
-cores in about an hour (see :func:`cpu_preset` for the sizes and why).
+Per-scene values (workspace affine, ball radius, token count) come from :data:`SCENE_GEOMETRY`,
+never from branches in model code. ``preset("paper", scene, model)`` reproduces the paper's
+configuration (docs/models.md) exactly; ``preset("cpu", ...)`` shrinks widths, depth and token count
+so that a useful model trains on two CPU cores in about an hour (see :func:`cpu_preset` for the
+sizes and why).
 """
 
 from __future__ import annotations
@@ -30,10 +31,11 @@ class SceneGeometry:
     cpu_tokens: int
 
 
-# SPEC §3: FPS centres, ball radius (m), affine centre c (sensor frame, m) and scale s. The CPU
-# token counts are the fewest whose balls reach the moving entity in over 90 % of a dataset's
-# frames: Two-Room's agent is about 20 returns among 8,000, and 64 balls reach it in only half of
-# the frames (128: 93 %), while 64 suffice for Push-T and Reacher (100 %).
+# The paper's tokenizer per scene (docs/models.md): FPS centres, ball radius (m), affine centre c
+# (sensor frame, m) and scale s. The CPU token counts are the fewest whose balls reach the moving
+# entity in over 90 % of a dataset's frames: Two-Room's agent is about 20 returns among 8,000, and
+# 64 balls reach it in only half of the frames (128: 93 %), while 64 suffice for Push-T and Reacher
+# (100 %).
 SCENE_GEOMETRY = {
     "cube": SceneGeometry(512, 0.03, (1.27, 0.0, 0.25), 0.75, cpu_tokens=128),
     "tworoom": SceneGeometry(256, 0.15, (4.29, 0.0, 0.29), 1.77, cpu_tokens=128),
@@ -44,7 +46,7 @@ SCENE_GEOMETRY = {
 
 @dataclass
 class EncoderConfig:
-    """Point-BERT tokenizer + LayerNorm-only ViT trunk (SPEC §3)."""
+    """Point-BERT tokenizer + LayerNorm-only ViT trunk (docs/models.md)."""
 
     tokens: int = 256
     radius: float = 0.15
@@ -63,7 +65,7 @@ class EncoderConfig:
 
 @dataclass
 class PredictorConfig:
-    """LeWorldModel's causal AdaLN-zero predictor and its action embedder (SPEC §4)."""
+    """LeWorldModel's causal AdaLN-zero predictor and its action embedder (docs/models.md)."""
 
     width: int = 192
     depth: int = 6
@@ -97,7 +99,7 @@ class ObjectiveConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation (SPEC §5)."""
+    """Optimisation (docs/models.md)."""
 
     lr: float = 5e-5
     weight_decay: float = 1e-3
@@ -110,12 +112,12 @@ class TrainConfig:
     window: int = 4
     # Windows cut from each sampled clip of ``window + windows_per_clip - 1`` consecutive model
     # steps: with 8, a batch of 32 windows encodes 44 clouds instead of 128 (the encoder is 95 % of
-    # a CPU step), and every window's loss is the one it has alone. 1: independent windows (SPEC §5).
+    # a CPU step), and every window's loss is the one it has alone. 1: independent windows (docs/models.md).
     windows_per_clip: int = 1
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
     seed: int = 0
-    # Where FPS starts while training: "first" (the lexicographically smallest point, SPEC §3) or
+    # Where FPS starts while training: "first" (the lexicographically smallest point, docs/models.md) or
     # "random" (another valid point per cloud and call, so the encoder sees many centre sets of a
     # scan). Evaluation always starts at the first point.
     fps_start: str = "first"

@@ -1,4 +1,4 @@
-"""The point encoder of Point-LeWM and Point-Delta-JEPA: metric-ball tokens into a ViT trunk (SPEC §3).
+"""The point encoder of Point-LeWM and Point-Delta-JEPA: metric-ball tokens into a ViT trunk (docs/models.md).
 
 cloud (B, N, 3), misses at −1 → drop misses → FPS centres + 32-point metric balls → offsets / s into a
 LayerNorm mini-PointNet → one token per ball, plus a sinusoidal code of the normalised centre →

@@ -1,4 +1,4 @@
-"""Point-cloud tokenization for the encoder (SPEC §3): drop misses, FPS centres, metric-ball neighbours.
+"""Point-cloud tokenization for the encoder (docs/models.md): drop misses, FPS centres, ball neighbours.
 
 Every choice here is a function of the point *coordinates*, never of their order, so the encoder is
 invariant to permuting a scan:

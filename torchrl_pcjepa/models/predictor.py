@@ -2,7 +2,7 @@
 
 Each block applies AdaLN-zero conditioning: the frame's action embedding produces a shift, a scale
 and a gate for the attention and the MLP branches, from a zero-initialised linear map, so an
-untrained predictor starts as the identity on its input (SPEC §4). Inside each branch the block
+untrained predictor starts as the identity on its input (docs/models.md). Inside each branch the block
 follows the reference: the modulated input passes an affine LayerNorm, qkv has no bias, and dropout
 acts on the attention weights, the attention output and after the MLP.
 """

@@ -131,7 +131,7 @@ def token_preset(name: str, scene: str, model: str = "vox-wm", action_size: int 
                  backbone: str | None = None, backbone_features: int = 0) -> TokenWorldModelConfig:
     """The configuration of a token model on ``scene`` at preset ``name`` ("paper" or "cpu").
 
-    Paper: the scene's SPEC grid, depth 6, 16 heads × 64, MLP 2048, context 3; AdamW at 1e-3, weight
+    Paper: the scene's grid, depth 6, 16 heads × 64, MLP 2048, context 3; AdamW at 1e-3, weight
     decay 1e-3, batch 512, 100 epochs. CPU: a coarser grid (:data:`CPU_GRID_DIMS`), depth 2,
     2 heads × 16, MLP 128, context 1, batch 64, 10 epochs, fp32 (35 k parameters on Two-Room): each
     of a CEM solve's 45,000 candidate steps runs the predictor over every token of a frame, so the

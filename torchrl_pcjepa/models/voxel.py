@@ -41,7 +41,7 @@ __all__ = ["GRID_DIMS", "GroundPlane", "VoxelGrid", "fit_ground_plane", "fit_gri
 VOX_FEATURES = 25
 VOXEL = 0.01  # metres: the deduplication voxel
 _HALF = 2048  # voxel indices within ±20 m of the canonical origin (the sensors reach 8 m)
-# SPEC §6: the token grid of each scene.
+# The paper's token grid of each scene (docs/models.md).
 GRID_DIMS = {"cube": (8, 8, 4), "reacher": (8, 8, 4), "pusht": (12, 11, 2), "tworoom": (10, 9, 3)}
 
 

@@ -1,4 +1,4 @@
-"""``LatentCEM``: the paper's CEM (SPEC §8) as a TorchRL ``MPCPlannerBase``, computed directly.
+"""``LatentCEM``: the paper's CEM (docs/planning.md) as a TorchRL ``MPCPlannerBase``, computed directly.
 
 Same ``forward`` and keys as TorchRL's ``CEMPlanner`` (it writes ``action``, the first block, and
 ``plan``, all of them), so the two are swappable. Instead of stepping a tensordict per candidate it
@@ -40,7 +40,8 @@ def fast_bf16(device) -> bool:
 
 @dataclass
 class CEMConfig:
-    """SPEC §8: 300 samples, 30 iterations, top 30, horizon 5, N(0, 1) start, sample 0 the mean.
+    """The paper's settings (docs/planning.md): 300 samples, 30 iterations, top 30, horizon 5,
+    N(0, 1) start, sample 0 the mean.
 
     ``clip``: keep candidates inside the z-scored image of the raw action box. The paper's CEM
     (stable-worldmodel's) never clips, so the default does not; either way :class:`LatentMPC`
@@ -64,7 +65,7 @@ class LatentCEM(MPCPlannerBase):
 
     Args:
         env: the latent env whose model, action bounds and device it plans with.
-        cfg: the CEM settings (SPEC §8 by default).
+        cfg: the CEM settings (the paper's, docs/planning.md, by default).
         seed: seeds the planner's own generator (:meth:`set_seed` restarts it).
 
     Examples:

@@ -14,7 +14,7 @@ travels in the tensordict and is reset per environment through TorchRL's ``_rese
 transforms and the policy hold none of it, so batched envs, auto-resets and collectors need no
 special case. The planner reads only ``latent_history``, ``action_history``, ``history_len`` and
 ``goal_latent``; it never knows which transform wrote the goal latent. A planner that returns its
-whole ``plan`` (ours) is executed for ``receding`` blocks before replanning (SPEC §8: 5 blocks = 25
+whole ``plan`` (ours) is executed for ``receding`` blocks before replanning (docs/planning.md: 5 blocks = 25
 env steps); TorchRL's planners return one block, so they replan every block.
 """
 
@@ -223,7 +223,7 @@ class LatentMPC(TensorDictModuleBase):
 
     Args:
         planner: an ``MPCPlannerBase`` on a :class:`LatentEnv` (:func:`make_planner`).
-        receding: blocks of a whole plan executed before replanning (SPEC §8: 5).
+        receding: blocks of a whole plan executed before replanning (docs/planning.md: 5).
 
     Examples:
         >>> from torchrl_pcjepa import make_env
