@@ -9,9 +9,9 @@ CEM's first sampling distribution. Printed, as medians over the pairs: the rank 
 the candidates of the predicted cost with the cost of the real final scan's latent and with the
 real final target's distance to the goal's (the scene's 3-D target, docs/goals.md); for the data's
 actions and the plan their predicted cost, real latent cost and target distance; the random
-candidates' real target distance and latent cost; the start's latent cost, the scale a predictor's
-error must stay under for the cost to tell the goal from the start; and the action
-sensitivity, the spread (interquartile range) of the predicted costs of the random candidates over
+candidates' real target distance and latent cost; the start's target distance and latent cost (the
+scale a predictor's error must stay under for the cost to tell the goal from the start); and the
+action sensitivity, the spread (interquartile range) of the predicted costs of the random candidates over
 that of their real latent costs. Both costs are squared distances in the same latent space, so a
 sensitivity far below 1 says the predictor moves the latent much less with the actions than the
 world does (it predicts from the frames and leaves the actions little say), far above 1 that it
@@ -76,6 +76,7 @@ def main() -> None:
         with torch.no_grad():
             z0, zg = model.encode(clouds)
         start_cost = float((z0 - zg).square().sum())
+        start_dist = float(np.linalg.norm(env.target_of(start) - goal_target))
         td = latent.initial_state(z0[None], zg[None])
         data = (pairs.raw_actions[i].reshape(horizon, -1) - mean) / std
         plan = planner(td)["plan"][0]
@@ -93,7 +94,7 @@ def main() -> None:
         iqr = lambda x: np.subtract(*np.percentile(x[2:], [75, 25]))  # noqa: E731
         sensitivity.append(iqr(predicted) / max(iqr(real), 1e-12))
         rows_out.append((predicted[:2], real[:2], dist[:2], np.median(dist[2:]), start_cost,
-                         np.median(real[2:])))
+                         np.median(real[2:]), start_dist))
         print(f"row {row}: rho(predicted, real latent cost) {rho_latent[-1]:.2f}, rho(predicted, target "
               f"distance) {rho_target[-1]:.2f}; data / plan: predicted {predicted[0]:.2f} / {predicted[1]:.2f}, "
               f"real {real[0]:.2f} / {real[1]:.2f}, target distance {dist[0]:.3f} / {dist[1]:.3f} "
@@ -109,7 +110,8 @@ def main() -> None:
     print(f"  random candidates' target distance {float(np.median([r[3] for r in rows_out])):.3f}, "
           f"real latent cost {float(np.median([r[5] for r in rows_out])):.3g}")
     # The scale a predictor's error must stay under: how far the goal's latent is from the start's.
-    print(f"  start's latent cost {float(np.median([r[4] for r in rows_out])):.3g}")
+    print(f"  start's latent cost {float(np.median([r[4] for r in rows_out])):.3g}, "
+          f"target distance {float(np.median([r[6] for r in rows_out])):.3f}")
     print(f"  action sensitivity (predicted over real cost spread of the random candidates) "
           f"{np.median(sensitivity):.2f}")
 

@@ -393,8 +393,8 @@ def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reach
     assert data < 0.02 and data < rand / 3
     # The data's actions end on the goal's scan, so their real latent cost is far under the start's.
     data_cost = float(re.search(r"data's actions: .*real latent cost ([0-9.e+-]+)", summary).group(1))
-    start_cost = float(re.search(r"start's latent cost ([0-9.e+-]+)", summary).group(1))
-    assert data_cost < start_cost / 3
+    start = re.search(r"start's latent cost ([0-9.e+-]+), target distance ([0-9.]+)", summary)
+    assert data_cost < float(start.group(1)) / 3 and data < float(start.group(2))
 
 
 def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path):
