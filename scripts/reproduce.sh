@@ -16,9 +16,10 @@ episodes_per_seed=${EPISODES:-50}
 # The predictor stage: only the predictor trains, on the frozen encoder's cached latents
 # (--frozen-encoder, docs/models.md); 32 validation pairs' open-loop error choose best.json.
 predictor_stage="--frozen-encoder --batch-size 256 --lr 5e-4 --epochs 4 --steps-per-epoch 1000 --monitor-pairs 32 --monitor-episodes 0"
-# Each stage starts (--init-from) from the previous stage's best.json; the first from the first
-# run's $first_stage_from.json.
-stages=() first_stage_from=best
+# Each stage starts (--init-from) from the previous stage's best.json, or its stage_from entry
+# (model: the last step); the first from the first run's $first_stage_from.json. A stage may name
+# its own --data (the last --data wins); extra_collect lists datasets to collect beside the first.
+stages=() stage_from=() first_stage_from=best extra_collect=()
 case "$model:$scene" in
   # Two-Room: the paper's 256 tokens and FPS from the first point, clips of 4 windows; 800 steps
   # of a 1,600-step schedule (the learning rate at half its peak), then the predictor stage from
@@ -35,10 +36,19 @@ case "$model:$scene" in
     stages=("--lr 1e-4 --steps-per-epoch 500 --epochs 3 --schedule-epochs 6 --windows-per-clip 8 --monitor-episodes 8 --seed 1"
             "$predictor_stage --seed 1") ;;
   # Push-T (the paper's 256 tokens): the whole 1,600-step schedule on clips of 4 windows, FPS from
-  # the first point, then the predictor stage from the last step's model (the measured 256-token
-  # model without "1600-steps" in its name is this run stopped at step 800, --max-steps 800).
+  # the first point, and the predictor stage from its last step
+  # (measured/pusht-point-lewm-cpu-256-tokens-1600-steps; the run stopped at step 800,
+  # --max-steps 800, gave measured/pusht-point-lewm-cpu-256-tokens); then from the stage's
+  # best.json 1,000 more steps end to end on a collection with mixed action noise
+  # (measured/pusht-point-lewm-cpu-256-tokens-mixed-e2e), and the predictor stage again, on the
+  # expert collection, from that run's last step.
   point-lewm:pusht) episodes=1000 train="--steps-per-epoch 200 --epochs 8 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
-    first_stage_from=model stages=("$predictor_stage --seed 0") ;;
+    mixed="$work/data/pusht-mixed"
+    extra_collect=("--episodes 800 --seed 1 --max-steps 150 --policy noise_max=0.6 --out $mixed")
+    first_stage_from=model stage_from=(best model)
+    stages=("$predictor_stage --seed 0"
+            "--data $mixed --tokens 256 --steps-per-epoch 250 --epochs 4 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
+            "$predictor_stage --tokens 256 --seed 0") ;;
   # Point-Delta-JEPA (windows of 6): FPS from the first point, as the paper. Two-Room: the
   # Point-LeWM recipe (the paper's 256 tokens, 800 steps of a 1,600-step schedule on clips of 4
   # windows, then the predictor stage from the last step's model). The 128-token model before it
@@ -60,6 +70,10 @@ if [ "$model:$scene" = point-lewm:cube ]; then
 fi
 data="$work/data/$scene" run="$work/runs/$scene-$model"
 pcjepa collect "$scene" --episodes "$episodes" --seed 0 --out "$data"
+for args in "${extra_collect[@]}"; do
+  # shellcheck disable=SC2086
+  pcjepa collect "$scene" $args
+done
 # --resume continues a killed run (and starts one that has no trainer state yet).
 # shellcheck disable=SC2086
 OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run" \
@@ -69,7 +83,7 @@ for i in "${!stages[@]}"; do
   # shellcheck disable=SC2086
   OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} pcjepa train --model "$model" --data "$data" --out "$run-stage$((i + 2))" \
       --preset cpu --init-from "$run/$from.json" ${stages[$i]} --resume
-  run="$run-stage$((i + 2))" from=best
+  run="$run-stage$((i + 2))" from=${stage_from[$i]:-best}
 done
 # The checkpoint that planned best in training, under the name the project ships it as.
 ckpt="$work/checkpoints/$scene-$model-cpu"
