@@ -93,25 +93,30 @@ def main() -> None:
         rho_target.append(spearmanr(predicted, dist)[0])
         iqr = lambda x: np.subtract(*np.percentile(x[2:], [75, 25]))  # noqa: E731
         sensitivity.append(iqr(predicted) / max(iqr(real), 1e-12))
-        rows_out.append((predicted[:2], real[:2], dist[:2], np.median(dist[2:]), start_cost,
-                         np.median(real[2:]), start_dist))
+        # Per pair: the data's actions and the plan (first two candidates), then scalars.
+        rows_out.append({"predicted": predicted[:2], "real": real[:2], "dist": dist[:2],
+                         "random_dist": np.median(dist[2:]), "random_real": np.median(real[2:]),
+                         "start_real": start_cost, "start_dist": start_dist})
         print(f"row {row}: rho(predicted, real latent cost) {rho_latent[-1]:.2f}, rho(predicted, target "
               f"distance) {rho_target[-1]:.2f}; data / plan: predicted {predicted[0]:.2f} / {predicted[1]:.2f}, "
               f"real {real[0]:.2f} / {real[1]:.2f}, target distance {dist[0]:.3f} / {dist[1]:.3f} "
               f"(random candidates {np.median(dist[2:]):.3f})")
-    med = lambda what, which: float(np.median([r[what][which] for r in rows_out]))  # noqa: E731
+
+    def med(key: str, which: int | None = None) -> float:
+        return float(np.median([r[key] if which is None else r[key][which] for r in rows_out]))
+
     print(f"\n{wm.scene}, {args.pairs} pairs x {args.candidates + 2} candidates (medians):")
     print(f"  rank correlation over candidates, predicted cost vs real latent cost {np.median(rho_latent):.2f}, "
           f"vs real target distance {np.median(rho_target):.2f}")
-    print(f"  data's actions: predicted {med(0, 0):.2f}, real latent cost {med(1, 0):.3g}, "
-          f"target distance {med(2, 0):.3f}")
-    print(f"  CEM plan:       predicted {med(0, 1):.2f}, real latent cost {med(1, 1):.3g}, "
-          f"target distance {med(2, 1):.3f}")
-    print(f"  random candidates' target distance {float(np.median([r[3] for r in rows_out])):.3f}, "
-          f"real latent cost {float(np.median([r[5] for r in rows_out])):.3g}")
+    print(f"  data's actions: predicted {med('predicted', 0):.2f}, real latent cost {med('real', 0):.3g}, "
+          f"target distance {med('dist', 0):.3f}")
+    print(f"  CEM plan:       predicted {med('predicted', 1):.2f}, real latent cost {med('real', 1):.3g}, "
+          f"target distance {med('dist', 1):.3f}")
+    print(f"  random candidates' target distance {med('random_dist'):.3f}, "
+          f"real latent cost {med('random_real'):.3g}")
     # The scale a predictor's error must stay under: how far the goal's latent is from the start's.
-    print(f"  start's latent cost {float(np.median([r[4] for r in rows_out])):.3g}, "
-          f"target distance {float(np.median([r[6] for r in rows_out])):.3f}")
+    print(f"  start's latent cost {med('start_real'):.3g}, "
+          f"target distance {med('start_dist'):.3f}")
     print(f"  action sensitivity (predicted over real cost spread of the random candidates) "
           f"{np.median(sensitivity):.2f}")
 
