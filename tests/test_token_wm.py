@@ -181,5 +181,7 @@ def test_the_train_command_builds_a_vox_wm_and_refuses_point_model_options(tworo
         main(args + ["--fps-start", "random"])
     with pytest.raises(SystemExit, match="--windows-per-clip"):
         main(args + ["--windows-per-clip", "2"])
+    with pytest.raises(SystemExit, match="--rollout-steps"):
+        main(args + ["--rollout-steps", "5"])
     assert main(args) in (0, None)
     assert load_world_model(tmp_path / "run" / "model.json").card["model"] == "vox-wm"

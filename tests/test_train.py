@@ -228,6 +228,38 @@ def test_a_frozen_encoder_stage_trains_only_the_predictor_on_aligned_latents(rea
     cfg.train.windows_per_clip = 2
     with pytest.raises(ValueError, match="windows_per_clip 1"):
         train(cfg, reacher_ds.folder, tmp_path / "clips", init_from=tmp_path / "a" / "model.json", **kw)
+    # the stage can also train on the predictor's own open-loop rollouts, logged beside the one-step term
+    cfg.train.windows_per_clip, cfg.train.rollout_steps = 1, 5
+    row = train(cfg, reacher_ds.folder, tmp_path / "roll", init_from=tmp_path / "a" / "model.json", **kw)
+    assert np.isfinite(row["train_rollout"]) and np.isfinite(row["val_rollout"])
+    assert row["train_loss"] == pytest.approx(row["train_pred"] + row["train_rollout"], rel=1e-5)
+    assert load_world_model(tmp_path / "roll" / "model.json").card["config"]["train"]["rollout_steps"] == 5
+    end_to_end = _cfg()
+    end_to_end.train.rollout_steps = 5
+    with pytest.raises(ValueError, match="rollout_steps trains the predictor stage"):
+        train(end_to_end, reacher_ds.folder, tmp_path / "e2e", **kw)
+
+
+def test_the_rollout_term_scores_the_predictor_on_its_own_outputs():
+    # Planning feeds the predictor its own predictions; the term must too, from a history of 1 to
+    # the context's latents, not the teacher-forced frames after it.
+    cfg = tiny_config("reacher")
+    cfg.train.rollout_steps = 4
+    jepa = PointJEPA(cfg).eval()
+    ctx, d, a_dim = jepa.context, cfg.encoder.latent, cfg.predictor.action_dim
+    g = torch.Generator().manual_seed(0)
+    z, a = torch.randn(3, ctx + 4, d, generator=g), torch.randn(3, ctx + 4, a_dim, generator=g)
+    def seed_drawing(n):  # a global seed under which the term draws a history of n latents
+        return next(s for s in range(100) if int(torch.randint(1, ctx + 1, (), generator=torch.manual_seed(s))) == n)
+
+    with torch.no_grad():
+        for n in range(1, ctx + 1):
+            expected = torch.nn.functional.mse_loss(
+                jepa.rollout(z[:, ctx - n:ctx], a[:, ctx - n:ctx - 1], a[:, ctx - 1:-1]), z[:, ctx:])
+            torch.manual_seed(seed_drawing(n))
+            assert float(jepa.rollout_loss(z, a)) == pytest.approx(float(expected), rel=1e-6)
+    with pytest.raises(ValueError, match="needs windows of"):
+        jepa.rollout_loss(z[:, :ctx + 2], a[:, :ctx + 2])
 
 
 def test_aligned_windows_start_on_multiples_of_the_frameskip(reacher_ds):

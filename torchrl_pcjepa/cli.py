@@ -81,7 +81,8 @@ def _cmd_train(args) -> None:
     meta = open_dataset(args.data).meta
     if args.model in TOKEN_KINDS:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
-                           ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens")):
+                           ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
+                           ("--rollout-steps", "rollout_steps")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -93,7 +94,7 @@ def _cmd_train(args) -> None:
         if args.tokens is not None:
             cfg.encoder = dataclasses.replace(cfg.encoder, tokens=args.tokens)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
-                 "fps_start", "windows_per_clip", "frozen_encoder"):
+                 "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
         if getattr(args, name) is not None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
@@ -342,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--frozen-encoder", dest="frozen_encoder", action="store_const", const=True, default=None,
                    help="point models: train only the predictor, on latents of the --init-from model's frozen "
                    "encoder, cached once under OUT/latents (a step costs milliseconds, not seconds)")
+    t.add_argument("--rollout-steps", dest="rollout_steps", type=NATURAL, default=None,
+                   help="with --frozen-encoder: also train the predictor on its own open-loop rollout over "
+                   "this many blocks, as CEM scores plans (None: the preset's 0, one-step targets only)")
     t.add_argument("--max-steps", type=COUNT, default=None,
                    help="stop after this many steps in all, keeping the learning-rate schedule of --epochs")
     t.set_defaults(func=_cmd_train)

@@ -181,6 +181,9 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     if frozen and t.windows_per_clip != 1:
         raise ValueError("windows_per_clip saves encoder passes; a frozen encoder's latents are cached, "
                          "so its windows are drawn independently (windows_per_clip 1)")
+    if t.rollout_steps and not frozen:
+        raise ValueError("rollout_steps trains the predictor stage (a frozen point encoder's cached latents); "
+                         "end to end each window would encode its rollout's frames too")
     saved = _state(out / "trainer.pt") if resume else None
     if frozen and init_from is None and saved is None:
         raise ValueError("frozen_encoder trains a predictor on the encoder of an --init-from model; "
@@ -206,9 +209,10 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         val = LatentWindows(ds, grids, t.window, "val", t.batch_size, t.val_fraction, t.seed)
     elif frozen:
         latents = _frozen_latents(model, ds, out / "latents", progress and rank == 0)
-        windows = LatentWindows(ds, latents, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank,
+        frames = max(t.window, model.context + t.rollout_steps) if t.rollout_steps else t.window
+        windows = LatentWindows(ds, latents, frames, "train", t.batch_size, t.val_fraction, t.seed + rank,
                                 aligned=True)
-        val = LatentWindows(ds, latents, t.window, "val", t.batch_size, t.val_fraction, t.seed, aligned=True)
+        val = LatentWindows(ds, latents, frames, "val", t.batch_size, t.val_fraction, t.seed, aligned=True)
     else:
         windows = TrainingWindows(ds, t.window, "train", t.batch_size, t.val_fraction, t.seed + rank,
                                   windows_per_clip=t.windows_per_clip)
@@ -320,8 +324,9 @@ def _frozen_latents(model: PointJEPA, ds, cache: Path, progress: bool) -> torch.
 def _validate(model, val, batches, device, autocast) -> dict:
     sums: dict = {}
     zs = []
-    gen_state = val.sampler.generator.get_state()
+    gen_state, rng = val.sampler.generator.get_state(), torch.get_rng_state()
     val.sampler.generator.manual_seed(0)  # the same validation windows every epoch
+    torch.manual_seed(0)  # and the same rollout history lengths
     with torch.no_grad(), autocast:
         for _ in range(batches):
             out = model.loss(val.sample().to(device))
@@ -330,6 +335,7 @@ def _validate(model, val, batches, device, autocast) -> dict:
                     sums[k] = sums.get(k, 0.0) + float(v) / batches
             zs.append(out["latents"][:, 0].float())
     val.sampler.generator.set_state(gen_state)
+    torch.set_rng_state(rng)
     return {**{f"val_{k}": v for k, v in sums.items()}, **collapse_monitor(torch.cat(zs))}
 
 

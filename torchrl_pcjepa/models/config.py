@@ -127,6 +127,12 @@ class TrainConfig:
     # instead of seconds, and the predictor learns the latents that planning will give it, not
     # ones normalised by batch statistics of 32 windows.
     frozen_encoder: bool = False
+    # With a frozen encoder: also roll the predictor out open loop over this many blocks from the
+    # start of each window (history of 1 to ``context`` latents, drawn per step) and add the mean
+    # squared error of its latents to the loss. CEM scores plans by a 5-block rollout from one
+    # latent at an episode's first solve; a predictor trained on one-step targets alone sees its
+    # own outputs only there, and the planner finds where they drift (docs/models.md). 0: off.
+    rollout_steps: int = 0
 
 
 @dataclass

@@ -168,7 +168,8 @@ class PointJEPA(nn.Module):
         is encoded frame by frame once and cut into every window it holds, ``(B·(L − T + 1), T)``:
         each window's loss is the one it would have alone, and a clip's frames are encoded once.
         With a frozen encoder the batch holds its cached latents ``latent (B, T, D)`` instead, and
-        the loss is the prediction term alone (the objectives only shape the encoder).
+        the loss is the prediction term alone (the objectives only shape the encoder), plus
+        :meth:`rollout_loss` when ``cfg.train.rollout_steps`` is set (windows of context + K frames).
         """
         steps, frames = self.cfg.train.window, batch["action"].shape[1]
         if frames < steps:
@@ -177,14 +178,20 @@ class PointJEPA(nn.Module):
         if frozen != ("latent" in batch.keys()):
             raise ValueError("a model with a frozen encoder trains on cached latents ('latent'), "
                              "any other on clouds ('point_cloud')")
-        z = clip_windows(batch["latent"] if frozen else self.encode(batch["point_cloud"]), steps)
-        a = clip_windows(batch["action"], steps)
+        z = batch["latent"] if frozen else self.encode(batch["point_cloud"])
+        a = batch["action"]
+        rollout = frozen and self.cfg.train.rollout_steps > 0
+        if not rollout:  # a rollout window keeps its frames: its first ``steps`` are the one-step window
+            z, a = clip_windows(z, steps), clip_windows(a, steps)
         ctx = self.context
         pred = F.mse_loss(self.predict(z[:, :ctx], a[:, :ctx]), z[:, 1:ctx + 1])
         out = {"pred": pred}
         o = self.cfg.objective
         if frozen:
             out["loss"] = pred
+            if rollout:
+                out["rollout"] = self.rollout_loss(z, a)
+                out["loss"] = pred + out["rollout"]
         elif o.kind == "sigreg":
             out["sigreg"] = sigreg(z.transpose(0, 1), o.sigreg_projections, o.sigreg_knots)
             out["loss"] = pred + o.sigreg_weight * out["sigreg"]
@@ -194,6 +201,29 @@ class PointJEPA(nn.Module):
             out["loss"] = pred + o.action_weight * out["action"]
         out["latents"] = z.detach()
         return out
+
+    def rollout_loss(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the open-loop rollout over windows ``latents (B, ℓ + K, D)``,
+        ``actions (B, ℓ + K, A)`` (ℓ the context, K ``cfg.train.rollout_steps``): from the latents
+        before frame ℓ, the last 1 to ℓ of them (drawn once per call, as planning meets every
+        history length), the predictor rolls out the next K blocks on its own outputs, scored
+        against the latents of frames ℓ … ℓ + K − 1.
+
+        Examples:
+            >>> from torchrl_pcjepa.models.config import preset
+            >>> cfg = preset("cpu", "tworoom")
+            >>> cfg.train.rollout_steps = 5
+            >>> jepa = PointJEPA(cfg)
+            >>> float(jepa.rollout_loss(torch.randn(4, 8, 96), torch.randn(4, 8, 10))) > 0
+            True
+        """
+        k, ctx = self.cfg.train.rollout_steps, self.context
+        if latents.shape[1] < ctx + k:
+            raise ValueError(f"a rollout of {k} blocks after a context of {ctx} needs windows of {ctx + k} "
+                             f"frames, got {latents.shape[1]}")
+        n = int(torch.randint(1, ctx + 1, ()))
+        roll = self.rollout(latents[:, ctx - n:ctx], actions[:, ctx - n:ctx - 1], actions[:, ctx - 1:ctx - 1 + k])
+        return F.mse_loss(roll, latents[:, ctx:ctx + k])
 
     def encoder_module(self, in_key: str = "point_cloud", out_key: str = "latent") -> TensorDictModule:
         """``point_cloud → latent`` as a ``TensorDictModule`` (keys renamable, e.g. for a goal cloud)."""
