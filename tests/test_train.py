@@ -249,6 +249,7 @@ def test_the_rollout_term_scores_the_predictor_on_its_own_outputs():
     ctx, d, a_dim = jepa.context, cfg.encoder.latent, cfg.predictor.action_dim
     g = torch.Generator().manual_seed(0)
     z, a = torch.randn(3, ctx + 4, d, generator=g), torch.randn(3, ctx + 4, a_dim, generator=g)
+
     def seed_drawing(n):  # a global seed under which the term draws a history of n latents
         return next(s for s in range(100) if int(torch.randint(1, ctx + 1, (), generator=torch.manual_seed(s))) == n)
 

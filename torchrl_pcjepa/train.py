@@ -209,7 +209,7 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         val = LatentWindows(ds, grids, t.window, "val", t.batch_size, t.val_fraction, t.seed)
     elif frozen:
         latents = _frozen_latents(model, ds, out / "latents", progress and rank == 0)
-        frames = max(t.window, model.context + t.rollout_steps) if t.rollout_steps else t.window
+        frames = max(t.window, model.context + t.rollout_steps)  # the window already holds context + 1
         windows = LatentWindows(ds, latents, frames, "train", t.batch_size, t.val_fraction, t.seed + rank,
                                 aligned=True)
         val = LatentWindows(ds, latents, frames, "val", t.batch_size, t.val_fraction, t.seed, aligned=True)

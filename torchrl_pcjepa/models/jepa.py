@@ -180,8 +180,8 @@ class PointJEPA(nn.Module):
                              "any other on clouds ('point_cloud')")
         z = batch["latent"] if frozen else self.encode(batch["point_cloud"])
         a = batch["action"]
-        rollout = frozen and self.cfg.train.rollout_steps > 0
-        if not rollout:  # a rollout window keeps its frames: its first ``steps`` are the one-step window
+        with_rollout = frozen and self.cfg.train.rollout_steps > 0
+        if not with_rollout:  # a rollout window keeps its frames: its first ``steps`` are the one-step window
             z, a = clip_windows(z, steps), clip_windows(a, steps)
         ctx = self.context
         pred = F.mse_loss(self.predict(z[:, :ctx], a[:, :ctx]), z[:, 1:ctx + 1])
@@ -189,7 +189,7 @@ class PointJEPA(nn.Module):
         o = self.cfg.objective
         if frozen:
             out["loss"] = pred
-            if rollout:
+            if with_rollout:
                 out["rollout"] = self.rollout_loss(z, a)
                 out["loss"] = pred + out["rollout"]
         elif o.kind == "sigreg":
