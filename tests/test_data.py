@@ -279,3 +279,18 @@ def test_a_collection_killed_before_its_first_meta_leaves_nothing_to_refuse(tmp_
     monkeypatch.setattr(dataset.Meta, "write", real)
     ds = collect("reacher", 1, tmp_path / "r", max_steps=10, progress=False)
     assert len(ds) == 11 and [p.name for p in tmp_path.iterdir()] == ["r"]
+
+
+def test_a_large_collection_lays_out_its_files_without_holding_them_in_memory(tmp_path):
+    # 150,000 planned rows of 100x100 scans are 6 GB of frames: laying them out must not build
+    # them in memory first (a 2000-episode Push-T collection was killed for memory that way).
+    script = (
+        "import resource, sys; from torchrl_pcjepa import make_env;"
+        "from torchrl_pcjepa.data.dataset import DatasetWriter;"
+        "w = DatasetWriter.create(sys.argv[1], make_env('reacher'), 1, 150_000, origin='test');"
+        "print(sum(w.meta.files.values()), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "big")], check=True,
+                         capture_output=True, text=True).stdout.split()
+    frame_bytes, peak_kib = int(out[0]), int(out[1])
+    assert frame_bytes > 150_000 * 100 * 100 * 4  # the ranges alone
+    assert peak_kib < 1.5 * 2**20  # under 1.5 GiB

@@ -198,8 +198,10 @@ class DatasetWriter:
         scene = env.scene
         meta = Meta(scene.name, sensor_cfg, scene.state_dim, scene.action_dim, scene.target_dim,
                     env.sensor.num_rays, capacity, planned_episodes, origin, extra=extra or {})
+        # One zero row expanded to the capacity: memmap_like reads only shapes and dtypes, so the
+        # frame files are laid out without ever holding ``capacity`` rows (40 kB each) in memory.
         template = row_template(meta.state_dim, meta.action_dim, meta.target_dim, meta.num_rays,
-                                capacity, None if source is None else source[:1].expand(capacity))
+                                1, None if source is None else source[:1]).expand(capacity)
         template.memmap_like(str(staging / FRAMES))
         meta.files = {str(p.relative_to(staging)): p.stat().st_size
                       for p in sorted((staging / FRAMES).glob("**/*.memmap"))}
