@@ -35,13 +35,15 @@ from torchrl_pcjepa.monitor import PlanningMonitor
 from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
 
 
-def play(env, start: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
-    """The final scan and target after ``actions (T, A)`` from ``start``."""
+def play(env, start: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, np.ndarray, bool]:
+    """The final scan and target after ``actions (T, A)`` from ``start``, and whether the goal was
+    reached on the way (where a protocol episode would have ended)."""
     env.scene.reset_to(start, goal)
+    reached = False
     for a in actions:
-        env.scene.step(a.astype(np.float32))
+        reached |= env.scene.step(a.astype(np.float32))
     final = env.scene.get_state()
-    return env.cloud_of(final), env.target_of(final)
+    return env.cloud_of(final), env.target_of(final), reached
 
 
 def main() -> None:
@@ -86,9 +88,9 @@ def main() -> None:
         raw = latent.raw_actions(plans).reshape(len(plans), offset, -1).numpy()  # as the env gets them
         finals = [play(env, start, goal, a) for a in raw]
         with torch.no_grad():
-            z = model.encode(torch.stack([c for c, _ in finals]))
+            z = model.encode(torch.stack([c for c, _, _ in finals]))
         real = (z - zg).square().sum(-1).numpy()
-        dist = np.array([np.linalg.norm(t - goal_target) for _, t in finals])
+        dist = np.array([np.linalg.norm(t - goal_target) for _, t, _ in finals])
         rho_latent.append(spearmanr(predicted, real)[0])
         rho_target.append(spearmanr(predicted, dist)[0])
         iqr = lambda x: np.subtract(*np.percentile(x[2:], [75, 25]))  # noqa: E731

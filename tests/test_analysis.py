@@ -397,6 +397,24 @@ def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reach
     assert data_cost < float(start.group(1)) / 3 and data < float(start.group(2))
 
 
+def test_oracle_plan_searches_in_the_simulator_and_replays_the_data_to_its_goal(reacher_data, reacher_ckpt):
+    """With the simulator as its dynamics, a search on the target distance must end nearer the goal
+    than the start, and the dataset's own actions must reach the goal by the scene's success rule
+    (the pairs' goal is where those actions lead): else the script's success column is not the
+    protocol's."""
+    import re
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "oracle_plan.py"
+    run = subprocess.run([sys.executable, str(script), str(reacher_ckpt), "--data", str(reacher_data),
+                          "--pairs", "2", "--samples", "16", "--iterations", "2", "--elites", "4"],
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    row = lambda name: re.search(rf"\| {re.escape(name)} \|\s*([0-9.]*)\s*\| ([0-9.]+) \|", run.stdout).groups()  # noqa: E731
+    assert row("the data's own actions")[0] == "100.0" and float(row("the data's own actions")[1]) < 0.02
+    start = float(row("(the start)")[1])
+    assert float(row("target")[1]) < start and row("latent")[0] in {"0.0", "50.0", "100.0"}
+
+
 def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path):
     """A noise-free Two-Room expert walks straight at its waypoint, so 25 steps' displacement gives
     their actions whole but where it turns at the door (most windows of the long episodes that hold

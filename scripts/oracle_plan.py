@@ -1,0 +1,111 @@
+"""How far does a model's latent cost lead a planner whose dynamics are perfect? For start–goal
+pairs of the protocol (validation episodes, 25 env steps apart), CEM searches the 25 steps' actions
+with every candidate played in the simulator instead of the predictor, scored by
+
+- ``latent``: the squared distance of the encoded final scan to the goal's latent (the model's
+  planning cost with a perfect predictor);
+- ``target``: the distance of the final 3-D target to the goal's (docs/goals.md), a cost that
+  leads to the goal, which checks that the search's budget suffices:
+
+    python scripts/oracle_plan.py checkpoints/pusht-point-lewm-cpu.json --data data/pusht
+
+Printed: per cost, the share of pairs whose final plan reaches the goal on the way (the scene's
+success rule, as a protocol episode ends) and the median final target distance, beside the data's
+own actions and the start. One open-loop plan per pair, where the protocol replans after 25 steps:
+what a perfect predictor would reach, not the protocol's rate. A latent cost that the ``target`` row
+solves and the ``latent`` row does not caps every predictor trained on that encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from plan_check import play
+from torchrl_pcjepa import make_env
+from torchrl_pcjepa.data.dataset import open_dataset
+from torchrl_pcjepa.data.windows import split_episodes
+from torchrl_pcjepa.models import load_world_model
+from torchrl_pcjepa.monitor import PlanningMonitor
+from torchrl_pcjepa.planning import LatentEnv
+from torchrl_pcjepa.progress import progress_bar
+
+
+def simulated_cem(score, shape, samples: int, iterations: int, elites: int, gen: torch.Generator):
+    """CEM over z-scored action blocks ``shape`` with ``score(plans (S, *shape)) -> costs (S,)``;
+    sample 0 is the current mean, as in the protocol's CEM. Returns the final mean."""
+    mean, std = torch.zeros(shape), torch.ones(shape)
+    for _ in range(iterations):
+        plans = mean + std * torch.randn(samples, *shape, generator=gen)
+        plans[0] = mean
+        best = plans[np.argsort(score(plans))[:elites]]
+        mean, std = best.mean(0), best.std(0)
+    return mean
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("--data", required=True, help="dataset folder of the model's scene")
+    ap.add_argument("--pairs", type=int, default=24, help="start-goal pairs from validation episodes")
+    ap.add_argument("--samples", type=int, default=64, help="CEM candidates per iteration")
+    ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--elites", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    wm = load_world_model(args.ckpt)
+    ds = open_dataset(args.data)
+    ds.check_scene(wm.scene)
+    model = wm.model.eval()
+    env = make_env(wm.scene, seed=0)
+    offset, fs = 25, model.cfg.predictor.frameskip
+    train_cfg = wm.card["config"]["train"]
+    val = split_episodes(len(ds.meta.episodes), train_cfg["val_fraction"], train_cfg["seed"])[1]
+    pairs = PlanningMonitor(ds, val, pairs=args.pairs, sim_episodes=0, offset=offset, seed=args.seed)
+    latent = LatentEnv(model, wm.action_mean, wm.action_std)
+    gen = torch.Generator().manual_seed(args.seed)
+    shape = (offset // fs, fs * len(wm.action_mean))
+    out = {"latent": [], "target": []}
+    data_reached, data_dist, start_dist = [], [], []
+    for i in progress_bar(range(len(pairs.rows)), desc="pairs", unit="pair"):
+        start, goal = pairs.start_state[i], pairs.goal_state[i]
+        goal_target = env.target_of(goal)
+        with torch.no_grad():
+            zg = model.encode(pairs.goal_cloud[i][None])[0]
+
+        def outcomes(plans):
+            raw = latent.raw_actions(plans).reshape(len(plans), offset, -1).numpy()  # as the env gets them
+            return [play(env, start, goal, a) for a in raw]
+
+        def latent_cost(plans):
+            with torch.no_grad():
+                z = model.encode(torch.stack([c for c, _, _ in outcomes(plans)]))
+            return (z - zg).square().sum(-1).numpy()
+
+        def target_cost(plans):
+            return np.array([np.linalg.norm(t - goal_target) for _, t, _ in outcomes(plans)])
+
+        for name, score in (("latent", latent_cost), ("target", target_cost)):
+            plan = simulated_cem(score, shape, args.samples, args.iterations, args.elites, gen)
+            _, t, reached = outcomes(plan[None])[0]
+            out[name].append((reached, float(np.linalg.norm(t - goal_target))))
+        _, t, reached = play(env, start, goal, pairs.raw_actions[i].numpy())
+        data_reached.append(reached)
+        data_dist.append(float(np.linalg.norm(t - goal_target)))
+        start_dist.append(float(np.linalg.norm(env.target_of(start) - goal_target)))
+
+    n = len(pairs.rows)
+    print(f"\n{wm.scene}, {n} pairs, CEM in the simulator ({args.samples} samples x {args.iterations} "
+          f"iterations, top {args.elites}, one open-loop plan of {offset} steps):")
+    print("| cost | goal reached % | median final target distance |")
+    print("|---|---|---|")
+    for name, rows in out.items():
+        print(f"| {name} | {100 * np.mean([r for r, _ in rows]):.1f} | {np.median([d for _, d in rows]):.3f} |")
+    print(f"| the data's own actions | {100 * np.mean(data_reached):.1f} | {np.median(data_dist):.3f} |")
+    print(f"| (the start) | | {np.median(start_dist):.3f} |")
+
+
+if __name__ == "__main__":
+    main()
