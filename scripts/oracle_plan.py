@@ -23,12 +23,7 @@ import argparse
 import numpy as np
 import torch
 
-from plan_check import play
-from torchrl_pcjepa import make_env
-from torchrl_pcjepa.data.dataset import open_dataset
-from torchrl_pcjepa.data.windows import split_episodes
-from torchrl_pcjepa.models import load_world_model
-from torchrl_pcjepa.monitor import PlanningMonitor
+from plan_check import OFFSET, load_pairs, play
 from torchrl_pcjepa.planning import LatentEnv
 from torchrl_pcjepa.progress import progress_bar
 
@@ -55,15 +50,9 @@ def main() -> None:
     ap.add_argument("--elites", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    wm = load_world_model(args.ckpt)
-    ds = open_dataset(args.data)
-    ds.check_scene(wm.scene)
-    model = wm.model.eval()
-    env = make_env(wm.scene, seed=0)
-    offset, fs = 25, model.cfg.predictor.frameskip
-    train_cfg = wm.card["config"]["train"]
-    val = split_episodes(len(ds.meta.episodes), train_cfg["val_fraction"], train_cfg["seed"])[1]
-    pairs = PlanningMonitor(ds, val, pairs=args.pairs, sim_episodes=0, offset=offset, seed=args.seed)
+    wm, env, pairs = load_pairs(args.ckpt, args.data, args.pairs, args.seed)
+    model = wm.model
+    offset, fs = OFFSET, model.cfg.predictor.frameskip
     latent = LatentEnv(model, wm.action_mean, wm.action_std)
     gen = torch.Generator().manual_seed(args.seed)
     shape = (offset // fs, fs * len(wm.action_mean))

@@ -35,6 +35,23 @@ from torchrl_pcjepa.monitor import PlanningMonitor
 from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
 
 
+OFFSET = 25  # the protocol's start-goal distance in env steps
+
+
+def load_pairs(ckpt, data, n_pairs: int, seed: int):
+    """A card's world model, an env of its scene and ``n_pairs`` protocol pairs (``OFFSET`` env steps
+    apart) from the validation episodes of the card's training split, as the training monitor
+    draws them."""
+    wm = load_world_model(ckpt)
+    ds = open_dataset(data)
+    ds.check_scene(wm.scene)
+    wm.model.eval()
+    train_cfg = wm.card["config"]["train"]
+    val = split_episodes(len(ds.meta.episodes), train_cfg["val_fraction"], train_cfg["seed"])[1]
+    pairs = PlanningMonitor(ds, val, pairs=n_pairs, sim_episodes=0, offset=OFFSET, seed=seed)
+    return wm, make_env(wm.scene, seed=0), pairs
+
+
 def play(env, start: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, np.ndarray, bool]:
     """The final scan and target after ``actions (T, A)`` from ``start``, and whether the goal was
     reached on the way (where a protocol episode would have ended)."""
@@ -54,17 +71,10 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=30, help="random candidates per pair")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    wm = load_world_model(args.ckpt)
-    ds = open_dataset(args.data)
-    ds.check_scene(wm.scene)
-    model = wm.model.eval()
-    env = make_env(wm.scene, seed=0)
-    offset, fs = 25, model.cfg.predictor.frameskip
+    wm, env, pairs = load_pairs(args.ckpt, args.data, args.pairs, args.seed)
+    model = wm.model
+    offset, fs = OFFSET, model.cfg.predictor.frameskip
     horizon = offset // fs
-    train_cfg = wm.card["config"]["train"]
-    val = split_episodes(len(ds.meta.episodes), train_cfg["val_fraction"], train_cfg["seed"])[1]
-    # The training monitor's pairs: the protocol's offset, drawn from the validation episodes.
-    pairs = PlanningMonitor(ds, val, pairs=args.pairs, sim_episodes=0, offset=offset, seed=args.seed)
     mean = torch.as_tensor(wm.action_mean).float().repeat(fs)
     std = torch.as_tensor(wm.action_std).float().repeat(fs)
     latent = LatentEnv(model, wm.action_mean, wm.action_std)
