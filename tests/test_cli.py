@@ -225,7 +225,7 @@ def test_every_option_of_every_command_says_what_it_does():
     assert silent == []
 
 
-def test_train_tokens_sets_the_point_encoders_fps_centres(tmp_path, monkeypatch):
+def test_train_tokens_and_predictor_depth_set_the_point_model(tmp_path, monkeypatch):
     import pytest
 
     import torchrl_pcjepa.train
@@ -244,3 +244,7 @@ def test_train_tokens_sets_the_point_encoders_fps_centres(tmp_path, monkeypatch)
     assert main([*argv, "--tokens", "256"]) == 0 and seen.pop("cfg").encoder.tokens == 256
     with pytest.raises(SystemExit, match="--tokens applies to the point models"):
         main([*argv[:2], "vox-wm", *argv[3:], "--tokens", "256"])
+    assert main(argv) == 0 and seen.pop("cfg").predictor.depth == 3  # the CPU preset's
+    assert main([*argv, "--predictor-depth", "6"]) == 0 and seen.pop("cfg").predictor.depth == 6
+    with pytest.raises(SystemExit, match="--predictor-depth applies to the point models"):
+        main([*argv[:2], "vox-wm", *argv[3:], "--predictor-depth", "6"])

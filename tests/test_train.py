@@ -167,6 +167,31 @@ def test_init_from_starts_from_saved_weights_with_a_fresh_schedule(reacher_ds, t
         train(other, reacher_ds.folder, tmp_path / "c", init_from=tmp_path / "a" / "model.json", **kw)
 
 
+def test_a_frozen_encoder_stage_can_deepen_the_loaded_predictor_from_its_function(reacher_ds, tmp_path):
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "a", **kw)
+    first = load_world_model(tmp_path / "a" / "model.json").model.eval()
+    cfg = _cfg()
+    cfg.predictor.depth += 2
+    with pytest.raises(ValueError, match="deepen the predictor"):  # end to end, the loaded encoder would move
+        train(cfg, reacher_ds.folder, tmp_path / "e2e", init_from=tmp_path / "a" / "model.json", **kw)
+    cfg.train.frozen_encoder, cfg.train.lr = True, 0.0
+    train(cfg, reacher_ds.folder, tmp_path / "b", init_from=tmp_path / "a" / "model.json", max_steps=1, **kw)
+    deep = load_world_model(tmp_path / "b" / "model.json")
+    assert deep.card["config"]["predictor"]["depth"] == first.cfg.predictor.depth + 2
+    # the added blocks start as the identity: the deeper predictor computes the loaded one's function
+    # (a step at lr 0 moves only the BatchNorm statistics, which are put back)
+    state = deep.model.state_dict()
+    state.update({k: v for k, v in first.state_dict().items() if "running" in k or "num_batches" in k})
+    deep.model.load_state_dict(state)
+    z, a = torch.randn(3, first.context, first.latent_dim), torch.randn(3, first.context, 10)
+    with torch.no_grad():
+        assert torch.allclose(deep.model.eval().predict(z, a), first.predict(z, a), atol=1e-6)
+    cfg.predictor.depth -= 1  # shallower than the loaded predictor: its trained blocks would be dropped
+    with pytest.raises(ValueError, match="configuration differs"):
+        train(cfg, reacher_ds.folder, tmp_path / "c", init_from=tmp_path / "b" / "model.json", **kw)
+
+
 def test_the_schedule_can_outlast_the_run(reacher_ds, tmp_path):
     cfg = _cfg()
     cfg.train.schedule_epochs = 4  # 12 scheduled steps, 6 run: the rate is still at half at the end

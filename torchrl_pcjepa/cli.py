@@ -82,7 +82,7 @@ def _cmd_train(args) -> None:
     if args.model in TOKEN_KINDS:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
                            ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
-                           ("--rollout-steps", "rollout_steps")):
+                           ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -93,6 +93,8 @@ def _cmd_train(args) -> None:
         cfg = preset(args.preset, meta.scene, args.model, action_size=meta.action_dim)
         if args.tokens is not None:
             cfg.encoder = dataclasses.replace(cfg.encoder, tokens=args.tokens)
+        if args.predictor_depth is not None:
+            cfg.predictor = dataclasses.replace(cfg.predictor, depth=args.predictor_depth)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
         if getattr(args, name) is not None:
@@ -343,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--frozen-encoder", dest="frozen_encoder", action="store_const", const=True, default=None,
                    help="point models: train only the predictor, on latents of the --init-from model's frozen "
                    "encoder, cached once under OUT/latents (a step costs milliseconds, not seconds)")
+    t.add_argument("--predictor-depth", dest="predictor_depth", type=COUNT, default=None,
+                   help="point models: predictor blocks (None: the preset's); a --frozen-encoder stage may "
+                   "deepen its --init-from model's predictor, the added blocks starting as the identity")
     t.add_argument("--rollout-steps", dest="rollout_steps", type=NATURAL, default=None,
                    help="with --frozen-encoder: also train the predictor on its own open-loop rollout over "
                    "this many blocks, as CEM scores plans (None: the preset's 0, one-step targets only)")

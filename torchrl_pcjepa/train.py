@@ -137,6 +137,32 @@ def _model_parts(cfg: dict) -> dict:
     return {k: v for k, v in json.loads(json.dumps(cfg)).items() if k not in ("train", "preset")}
 
 
+def _load_init(model: torch.nn.Module, init, cfg, frozen: bool, name) -> None:
+    """Load an ``--init-from`` model's weights into ``model``.
+
+    Only the training settings may differ, except that a frozen-encoder stage may give the
+    predictor more blocks than the loaded one: its first blocks are the loaded ones and the added
+    blocks start as the identity (their AdaLN-zero gates are zero), so the stage starts from the
+    loaded model's function and trains the extra depth from there.
+    """
+    have, want = _model_parts(init.card["config"]), _model_parts(cfg.to_dict())
+    loaded_depth = have.get("predictor", {}).get("depth")
+    deeper = (frozen and loaded_depth is not None and want["predictor"]["depth"] > loaded_depth
+              and {**have, "predictor": {**have["predictor"], "depth": want["predictor"]["depth"]}} == want)
+    if have != want and not deeper:
+        raise ValueError(f"--init-from {name}: that model's configuration differs from this run's "
+                         "(only the training settings may change, and a --frozen-encoder stage may "
+                         "deepen the predictor)")
+    if not deeper:
+        model.load_state_dict(init.model.state_dict())
+        return
+    missing, unexpected = model.load_state_dict(init.model.state_dict(), strict=False)
+    added = tuple(f"predictor.blocks.{i}." for i in range(loaded_depth, want["predictor"]["depth"]))
+    if unexpected or not all(k.startswith(added) for k in missing):
+        raise ValueError(f"--init-from {name}: its weights do not match its configuration "
+                         f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+
+
 def _score(row: dict) -> tuple:
     """Checkpoints rank by simulated planning success, then by open-loop error (lower is better)."""
     return (row.get("success", 0.0), -row.get("open_loop_error", math.inf))
@@ -191,11 +217,7 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     # With --resume the run's own state wins; --init-from applies when there is none yet, so one
     # command both starts a continuation and resumes it after a kill.
     if init_from is not None and saved is None:
-        init = load_world_model(init_from)
-        if _model_parts(init.card["config"]) != _model_parts(cfg.to_dict()):
-            raise ValueError(f"--init-from {init_from}: that model's configuration differs from this run's "
-                             "(only the training settings may change)")
-        model.load_state_dict(init.model.state_dict())
+        _load_init(model, load_world_model(init_from), cfg, frozen, init_from)
     if saved is not None:
         # Through from_dict, so that a run saved before a setting existed compares with its default.
         if config_from_dict(saved["config"]).to_dict() != cfg.to_dict():
