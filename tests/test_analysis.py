@@ -118,6 +118,14 @@ def test_properties_read_the_state_layouts():
     yaw = property_values("cube", qpos[None], np.zeros((1, 3)))["cube yaw, mod 90° (heading of 4·yaw)"]
     assert np.allclose(yaw, [[1, 0]])
     assert set(PROPERTIES) == {"tworoom", "pusht", "reacher", "cube"}
+    from envs import make_scene
+
+    pusht, state = make_scene("pusht"), np.array([300.0, 200.0, 250.0, 260.0, 2.5, 0.0, 0.0])
+    pusht.set_state(state)
+    block = pusht._block
+    centre = property_values("pusht", state[None], np.zeros((1, 9)))["block centre of mass"]
+    assert np.allclose(centre, [tuple(block.local_to_world(block.center_of_gravity))])
+    assert np.isclose(np.linalg.norm(centre - state[2:4]), 45.0)  # from the body origin
     with pytest.raises(ValueError, match="no probe properties"):
         property_values("pong", np.zeros((1, 2)), np.zeros((1, 3)))
 
@@ -433,3 +441,46 @@ def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path)
     assert run.returncode == 0, run.stderr
     clean, noisy = (float(x) for x in re.findall(r"tworoom +position change +([0-9.]+)", run.stdout))
     assert clean < 0.5 and noisy > 0.8, run.stdout
+
+
+def test_state_to_latent_finds_what_a_latent_is_a_function_of(tmp_path):
+    """Latents made of the fingertip's position alone are explained by that view and not by the
+    joint velocities: the script's R² is over the latent's dimensions, from the named state view."""
+    import re
+
+    from torchrl_pcjepa.data.collect import collect
+
+    collect("reacher", 24, tmp_path / "data", workers=2, max_steps=60, progress=False)
+    ds = open_dataset(tmp_path / "data")
+    rows = probe_rows(ds, 2)
+    tip = ds.frames["target"][torch.as_tensor(rows)].numpy()[:, 3:6].astype(np.float64)
+    mix = np.random.default_rng(0).normal(size=(3, 16))
+    latents = np.tanh((tip - tip.mean(0)) / tip.std(0) @ mix)
+    (tmp_path / "probe" / "latents").mkdir(parents=True)
+    np.save(tmp_path / "probe" / "latents" / "00000000.npy", latents.astype(np.float32))
+    script = Path(__file__).resolve().parents[1] / "scripts" / "state_to_latent.py"
+    run = subprocess.run([sys.executable, str(script), str(tmp_path / "probe"), "--data", str(tmp_path / "data"),
+                          "--every", "2"], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    r2 = {name: float(v) for name, v in re.findall(r"\| ([a-z ()]+) \| (-?[0-9.]+) \|", run.stdout)}
+    assert r2["fingertip position"] > 0.9 and r2["joint velocities"] < 0.5, run.stdout
+    wrong = subprocess.run([sys.executable, str(script), str(tmp_path / "probe"), "--data", str(tmp_path / "data")],
+                           capture_output=True, text=True)
+    assert wrong.returncode != 0 and "not the same run" in wrong.stderr
+
+
+def test_raised_tokens_read_the_two_room_agent_better_than_all_tokens(tmp_path):
+    """The Two-Room agent is the only raised thing that moves: the mean centre code of the tokens
+    over it tracks the agent, the mean over every token (mostly floor) much less."""
+    import re
+
+    from torchrl_pcjepa.data.collect import collect
+
+    collect("tworoom", 30, tmp_path / "data", workers=2, max_steps=60, progress=False)
+    card = Path(__file__).resolve().parents[1] / "checkpoints" / "tworoom-point-lewm-cpu.json"
+    script = Path(__file__).resolve().parents[1] / "scripts" / "raised_tokens.py"
+    run = subprocess.run([sys.executable, str(script), str(card), "--data", str(tmp_path / "data"), "--every", "3"],
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    every, raised = (float(v) for v in re.findall(r"\| (?:every token|tokens with [^|]+) \| (-?[0-9.]+) \|", run.stdout))
+    assert raised > 0.4 and raised > every + 0.2, run.stdout

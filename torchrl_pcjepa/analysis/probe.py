@@ -59,6 +59,17 @@ def _headings(angles: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(a), np.sin(a)], -1).reshape(len(a), -1)
 
 
+def _pusht_block_centre(state: np.ndarray) -> np.ndarray:
+    """The T's centre of mass (px): its body origin, the middle of the bar's top edge, plus the
+    centre of gravity turned by the block's angle."""
+    from envs.pusht import BLOCK_COG
+
+    a = np.asarray(state[:, 4], np.float64)
+    c, s = np.cos(a), np.sin(a)
+    gx, gy = BLOCK_COG
+    return np.stack([state[:, 2] + c * gx - s * gy, state[:, 3] + s * gx + c * gy], -1)
+
+
 def _cube_yaw(quat_wxyz: np.ndarray) -> np.ndarray:
     w, x, y, z = np.asarray(quat_wxyz, np.float64).T
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
@@ -83,6 +94,9 @@ PROPERTIES: dict[str, tuple[Property, ...]] = {
     "pusht": (
         Property("agent position", "px", lambda s, t: s[:, 0:2]),
         Property("block position", "px", lambda s, t: s[:, 2:4]),
+        # A latent that holds where the T's mass is but not which way it points reads its body
+        # origin, 45 px off the centre along the heading, only partly.
+        Property("block centre of mass", "px", lambda s, t: _pusht_block_centre(s)),
         Property("block angle (heading)", "unit vector", lambda s, t: _headings(s[:, 4])),
         Property("agent velocity", "px/s", lambda s, t: s[:, 5:7]),
     ),
