@@ -248,3 +248,5 @@ def test_train_tokens_and_predictor_depth_set_the_point_model(tmp_path, monkeypa
     assert main([*argv, "--predictor-depth", "6"]) == 0 and seen.pop("cfg").predictor.depth == 6
     with pytest.raises(SystemExit, match="--predictor-depth applies to the point models"):
         main([*argv[:2], "vox-wm", *argv[3:], "--predictor-depth", "6"])
+    with pytest.raises(SystemExit, match="--encoder-from applies to the point models"):
+        main([*argv[:2], "vox-wm", *argv[3:], "--encoder-from", "x.json"])

@@ -167,6 +167,41 @@ def test_init_from_starts_from_saved_weights_with_a_fresh_schedule(reacher_ds, t
         train(other, reacher_ds.folder, tmp_path / "c", init_from=tmp_path / "a" / "model.json", **kw)
 
 
+def test_encoder_from_starts_a_delta_jepa_in_a_lewm_latent_space(reacher_ds, tmp_path):
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(_cfg(), reacher_ds.folder, tmp_path / "lewm", **kw)
+    lewm = load_world_model(tmp_path / "lewm" / "model.json").model.eval()
+    cfg = tiny_config("reacher", "point-delta-jepa")
+    cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size, cfg.train.lr = 1, 1, 4, 0.0
+    train(cfg, reacher_ds.folder, tmp_path / "pdj", encoder_from=tmp_path / "lewm" / "model.json", **kw)
+    pdj = load_world_model(tmp_path / "pdj" / "model.json")
+    assert pdj.card["model"] == "point-delta-jepa"
+    assert pdj.model.decoder is not None and pdj.model.context == 5
+    # the loaded encoder and projector compute the LeWM's latents (a step at lr 0 moves only the
+    # projector's BatchNorm statistics, which are put back)
+    state = pdj.model.state_dict()
+    state.update({k: v for k, v in lewm.state_dict().items() if k.startswith("projector.") and
+                  ("running" in k or "num_batches" in k)})
+    pdj.model.load_state_dict(state)
+    clouds = torch.as_tensor(ranges_to_cloud(reacher_ds.frames["ranges"][[0, 7]], reacher_ds.directions()))
+    with torch.no_grad():
+        assert torch.allclose(pdj.model.eval().encode(clouds), lewm.encode(clouds), atol=1e-5)
+    # a predictor stage on the loaded encoder: its cached latents are the LeWM's
+    cfg.train.frozen_encoder = True
+    train(cfg, reacher_ds.folder, tmp_path / "stage", encoder_from=tmp_path / "lewm" / "model.json", **kw)
+    stage = load_world_model(tmp_path / "stage" / "model.json").model.eval()
+    with torch.no_grad():
+        assert torch.allclose(stage.encode(clouds), lewm.encode(clouds), atol=1e-5)
+    cfg.train.frozen_encoder = False
+    wider = tiny_config("reacher", "point-delta-jepa")
+    wider.encoder.width = 48
+    with pytest.raises(ValueError, match="encoder differs"):
+        train(wider, reacher_ds.folder, tmp_path / "w", encoder_from=tmp_path / "lewm" / "model.json", **kw)
+    with pytest.raises(ValueError, match="name one"):
+        train(cfg, reacher_ds.folder, tmp_path / "both", encoder_from=tmp_path / "lewm" / "model.json",
+              init_from=tmp_path / "lewm" / "model.json", **kw)
+
+
 def test_a_frozen_encoder_stage_can_deepen_the_loaded_predictor_from_its_function(reacher_ds, tmp_path):
     kw = {"progress": False, "monitor_pairs": 0}
     train(_cfg(), reacher_ds.folder, tmp_path / "a", **kw)

@@ -82,7 +82,8 @@ def _cmd_train(args) -> None:
     if args.model in TOKEN_KINDS:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
                            ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
-                           ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth")):
+                           ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth"),
+                           ("--encoder-from", "encoder_from")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -101,7 +102,8 @@ def _cmd_train(args) -> None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
                 max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
-                monitor_episodes=args.monitor_episodes, token_cache=args.token_cache)
+                monitor_episodes=args.monitor_episodes, token_cache=args.token_cache,
+                encoder_from=args.encoder_from)
     print(train_summary(row, Path(args.out), args.monitor_episodes))
 
 
@@ -320,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--device", default=None, help="torch device (None: cuda when available, else cpu)")
     t.add_argument("--init-from", dest="init_from", default=None,
                    help="model.json to start from (fresh optimiser and schedule)")
+    t.add_argument("--encoder-from", dest="encoder_from", default=None,
+                   help="point models: model.json of a point model of any objective whose encoder and "
+                   "projector this run starts from (the rest fresh; the encoders must be configured alike)")
     t.add_argument("--epochs", type=COUNT, help="epochs to run (None: the preset's)")
     t.add_argument("--schedule-epochs", dest="schedule_epochs", type=COUNT,
                    help="length of the cosine schedule in epochs (default: --epochs)")

@@ -163,6 +163,28 @@ def _load_init(model: torch.nn.Module, init, cfg, frozen: bool, name) -> None:
                          f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
 
 
+def _load_encoder(model: torch.nn.Module, init, cfg, name) -> None:
+    """Start ``model``'s encoder and projector from those of another point model ``init``.
+
+    The two may differ in objective, predictor and training (a Point-Delta-JEPA started from a
+    Point-LeWM's latent space, say), not in the encoder: the latent must be the function the loaded
+    weights compute. The action embedder, predictor and action decoder start fresh.
+    """
+    if not isinstance(init.model, PointJEPA):
+        raise ValueError(f"--encoder-from {name}: not a point model (its encoder is a frozen grid)")
+    have, want = _model_parts(init.card["config"]), _model_parts(cfg.to_dict())
+    if have["scene"] != want["scene"]:
+        raise ValueError(f"--encoder-from {name}: a {have['scene']} model, this run is {want['scene']}")
+    if have["encoder"] != want["encoder"]:
+        raise ValueError(f"--encoder-from {name}: its encoder differs from this run's "
+                         f"({have['encoder']} against {want['encoder']})")
+    if have["predictor"]["projector_hidden"] != want["predictor"]["projector_hidden"]:
+        raise ValueError(f"--encoder-from {name}: its projector is {have['predictor']['projector_hidden']} "
+                         f"wide, this run's {want['predictor']['projector_hidden']}")
+    model.encoder.load_state_dict(init.model.encoder.state_dict())
+    model.projector.load_state_dict(init.model.projector.state_dict())
+
+
 def _score(row: dict) -> tuple:
     """Checkpoints rank by simulated planning success, then by open-loop error (lower is better)."""
     return (row.get("success", 0.0), -row.get("open_loop_error", math.inf))
@@ -171,14 +193,17 @@ def _score(row: dict) -> tuple:
 def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool = False,
           device: str | None = None, max_steps: int | None = None, val_batches: int = 4,
           checkpoint_every: int = 200, progress: bool = True, init_from=None, monitor_pairs: int = 16,
-          monitor_episodes: int = 8, token_cache=None) -> dict:
+          monitor_episodes: int = 8, token_cache=None, encoder_from=None) -> dict:
     """Train ``cfg`` on the dataset folder ``data`` into the run folder ``out``; return the last log row.
 
     ``max_steps`` stops early (the schedule still spans the whole run), for tests and smoke runs.
     ``init_from`` (a model card) starts from that model's weights, with a fresh optimiser and
     schedule, for a run that continues a committed checkpoint whose trainer state is gone.
     ``monitor_pairs`` validation pairs (0: no planning signals) and ``monitor_episodes`` simulated
-    protocol episodes per epoch choose the ``best`` checkpoint. ``token_cache``: where a token
+    protocol episodes per epoch choose the ``best`` checkpoint. ``encoder_from`` (a point model's
+    card) starts only the encoder and its projector from that model, whatever its objective, for a
+    run that keeps a latent space another objective found (with ``frozen_encoder``, a predictor
+    stage on that encoder). ``token_cache``: where a token
     model's per-frame grids are cached (default ``out/tokens``; one cache serves every run on the
     same dataset and grid).
     """
@@ -211,13 +236,19 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         raise ValueError("rollout_steps trains the predictor stage (a frozen point encoder's cached latents); "
                          "end to end each window would encode its rollout's frames too")
     saved = _state(out / "trainer.pt") if resume else None
-    if frozen and init_from is None and saved is None:
-        raise ValueError("frozen_encoder trains a predictor on the encoder of an --init-from model; "
+    if frozen and init_from is None and encoder_from is None and saved is None:
+        raise ValueError("frozen_encoder trains a predictor on the encoder of an --init-from (or --encoder-from) model; "
                          "name the model whose encoder to freeze")
     # With --resume the run's own state wins; --init-from applies when there is none yet, so one
     # command both starts a continuation and resumes it after a kill.
+    if init_from is not None and encoder_from is not None:
+        raise ValueError("--init-from loads a whole model and --encoder-from its encoder alone: name one")
+    if encoder_from is not None and token:
+        raise ValueError("--encoder-from starts a point model's encoder; a token model's grid is not learnt")
     if init_from is not None and saved is None:
         _load_init(model, load_world_model(init_from), cfg, frozen, init_from)
+    if encoder_from is not None and saved is None:
+        _load_encoder(model, load_world_model(encoder_from), cfg, encoder_from)
     if saved is not None:
         # Through from_dict, so that a run saved before a setting existed compares with its default.
         if config_from_dict(saved["config"]).to_dict() != cfg.to_dict():
