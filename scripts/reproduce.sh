@@ -53,10 +53,21 @@ case "$model:$scene" in
   # Point-LeWM recipe (the paper's 256 tokens, 800 steps of a 1,600-step schedule on clips of 4
   # windows, then the predictor stage from the last step's model). The 128-token model before it
   # (measured/tworoom-point-delta-jepa-cpu-128-tokens) took 1,000 steps, best.json by 16 simulated
-  # episodes per epoch. Reacher: best.json by 8 simulated episodes per epoch.
+  # episodes per epoch.
   point-delta-jepa:tworoom) episodes=2000 train="--tokens 256 --steps-per-epoch 200 --epochs 8 --max-steps 800 --windows-per-clip 4 --fps-start first --monitor-episodes 0 --seed 0"
     first_stage_from=model stages=("$predictor_stage --tokens 256 --seed 0") ;;
-  point-delta-jepa:reacher) episodes=1000 train="--steps-per-epoch 400 --epochs 4 --schedule-epochs 8 --windows-per-clip 8 --monitor-episodes 8 --seed 0" ;;
+  # Reacher: from scratch the action term cannot hold the latents apart on uniform random actions
+  # (the earlier recipe, "--steps-per-epoch 400 --epochs 4 --schedule-epochs 8 --windows-per-clip 8
+  # --monitor-episodes 8 --seed 0", collapsed; docs/results.md). So the run starts in the shipped
+  # Point-LeWM's latent space (LEWM: its card; `scripts/reproduce.sh reacher` rebuilds it): 1,000
+  # steps of a Point-Delta-JEPA predictor on that frozen encoder, then 400 steps end to end with
+  # the action-reconstruction objective (the decoder starts fresh), then the predictor stage from
+  # the last step.
+  point-delta-jepa:reacher) episodes=1000
+    train="--encoder-from ${LEWM:-checkpoints/reacher-point-lewm-cpu.json} --frozen-encoder --batch-size 256 --lr 5e-4 --epochs 1 --steps-per-epoch 1000 --monitor-pairs 32 --monitor-episodes 0 --seed 0"
+    first_stage_from=model stage_from=(model)
+    stages=("--lr 1e-4 --steps-per-epoch 100 --epochs 4 --windows-per-clip 8 --monitor-pairs 16 --monitor-episodes 0 --seed 0"
+            "$predictor_stage --seed 0") ;;
   # Vox-WM: the predictor trains on cached grids; best.json is the lowest open-loop error on 4
   # validation pairs (a simulated check per epoch would cost more than the training).
   vox-wm:tworoom) episodes=2000 train="--epochs 3 --steps-per-epoch 2000 --monitor-pairs 4 --monitor-episodes 0" ;;
