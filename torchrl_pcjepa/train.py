@@ -239,12 +239,12 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     if frozen and init_from is None and encoder_from is None and saved is None:
         raise ValueError("frozen_encoder trains a predictor on the encoder of an --init-from (or --encoder-from) model; "
                          "name the model whose encoder to freeze")
-    # With --resume the run's own state wins; --init-from applies when there is none yet, so one
-    # command both starts a continuation and resumes it after a kill.
     if init_from is not None and encoder_from is not None:
         raise ValueError("--init-from loads a whole model and --encoder-from its encoder alone: name one")
     if encoder_from is not None and token:
         raise ValueError("--encoder-from starts a point model's encoder; a token model's grid is not learnt")
+    # With --resume the run's own state wins; --init-from (or --encoder-from) applies when there is
+    # none yet, so one command both starts a continuation and resumes it after a kill.
     if init_from is not None and saved is None:
         _load_init(model, load_world_model(init_from), cfg, frozen, init_from)
     if encoder_from is not None and saved is None:
