@@ -2,6 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from envs import make_scene
 from torchrl_pcjepa.cli import main
 
 
@@ -250,3 +251,13 @@ def test_train_tokens_and_predictor_depth_set_the_point_model(tmp_path, monkeypa
         main([*argv[:2], "vox-wm", *argv[3:], "--predictor-depth", "6"])
     with pytest.raises(SystemExit, match="--encoder-from applies to the point models"):
         main([*argv[:2], "vox-wm", *argv[3:], "--encoder-from", "x.json"])
+    assert main(argv) == 0 and seen.pop("cfg").encoder.ground is None  # the paper: every return
+    assert main([*argv, "--min-height", "0.03"]) == 0
+    enc = seen.pop("cfg").encoder
+    scene = make_scene("reacher")
+    plane = data.sensor(scene.model).ground_plane(scene.model, scene.ground_geoms[0])
+    assert enc.min_height == 0.03 and enc.ground == plane  # the dataset sensor's floor
+    with pytest.raises(SystemExit, match="--min-height must be a height"):
+        main([*argv, "--min-height", "-0.1"])
+    with pytest.raises(SystemExit, match="--min-height applies to the point models"):
+        main([*argv[:2], "vox-wm", *argv[3:], "--min-height", "0.03"])

@@ -232,3 +232,33 @@ def test_the_cpu_preset_tokens_see_the_pusht_pusher():
     assert set(held) == {"agent", "block"}
     assert min(held.values()) >= 0.9, held
     assert _frames_holding_each_moving_body("pusht", 64)["agent"] < 0.8  # what the check catches
+
+
+def test_ground_removal_leaves_the_latent_of_what_stands_on_the_ground(pusht_scans):
+    # The encoder with a ground plane tokenizes the returns above it and nothing else: a scan
+    # and the same scan with its floor returns cut away encode alike, bit for bit.
+    import dataclasses
+
+    from torchrl_pcjepa.models.config import preset
+    from torchrl_pcjepa.models.encoder import PointEncoder
+
+    env = make_env("pusht", seed=0)
+    plane = env.sensor.ground_plane(env.scene.model, env.scene.ground_geoms[0])
+    cfg = dataclasses.replace(preset("cpu", "pusht").encoder, tokens=16, ground=plane, min_height=0.03)
+    enc = PointEncoder(cfg).eval()
+    height = pusht_scans @ torch.tensor(plane[:3], dtype=torch.float32) + plane[3]
+    standing = (pusht_scans != -1).any(-1) & (height >= 0.03)
+    assert 50 < int(standing[0].sum()) < 1000  # the T and the pusher, among 8,000 returns
+    cut = torch.where(standing.unsqueeze(-1), pusht_scans, torch.full_like(pusht_scans, -1.0))
+    assert torch.equal(enc(pusht_scans), enc(cut))
+    assert not torch.equal(PointEncoder(dataclasses.replace(cfg, ground=None)).eval()(pusht_scans), enc(cut))
+
+
+def test_ground_removal_refuses_a_cloud_with_nothing_above_the_ground():
+    from torchrl_pcjepa.models.grouping import drop_low
+
+    floor = torch.cat([torch.rand(2, 100, 2), torch.full((2, 100, 1), 0.01)], -1)
+    floor[1, 0, 2] = 0.5  # the second cloud keeps one point
+    with pytest.raises(ValueError, match="cloud 0: ground removal left nothing"):
+        drop_low(floor, (0.0, 0.0, 1.0, 0.0), 0.03)
+    assert int((drop_low(floor[1], (0.0, 0.0, 1.0, 0.0), 0.03) != -1).any(-1).sum()) == 1

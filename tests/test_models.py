@@ -1,4 +1,5 @@
 import json
+import dataclasses
 
 import numpy as np
 import pytest
@@ -127,6 +128,20 @@ def test_a_few_hundred_steps_cut_the_prediction_loss_without_collapse(model, ste
     assert z.std(0).min() > 1e-3 and z.std(0).mean() > 0.05  # latents still spread over the batch
     if model == "point-lewm":
         assert np.mean([h["sigreg"] for h in history[-4:]]) < 10
+
+
+def test_a_card_keeps_its_ground_removal(tmp_path, clouds):
+    cfg = tiny()
+    cfg.encoder = dataclasses.replace(cfg.encoder, ground=(0.0, 0.0, 1.0, 0.5), min_height=0.03)
+    jepa = PointJEPA(cfg).eval()
+    wm = load_world_model(save_world_model(tmp_path / "m", jepa, [0.0, 0.0], [1.0, 1.0]))
+    assert wm.model.cfg.encoder.ground == (0.0, 0.0, 1.0, 0.5) and wm.model.cfg.encoder.min_height == 0.03
+    floor = clouds[:1].clone()
+    low = (floor != -1).any(-1) & (floor[..., 2] + 0.5 < 0.03)
+    assert 0 < int(low.sum()) < int((floor != -1).any(-1).sum())
+    floor[low] = -1.0  # what the card's ground removal drops, dropped by hand
+    with torch.no_grad():
+        torch.testing.assert_close(wm.model.encode(clouds[:1]), wm.model.encode(floor), rtol=0, atol=0)
 
 
 def test_checkpoint_round_trip_and_refusals(tmp_path, clouds):

@@ -129,3 +129,20 @@ def test_moving_camera_is_refused():
       <camera name="c"/></body></worldbody></mujoco>"""
     with pytest.raises(ValueError, match="moving body"):
         RangeSensor(mujoco.MjModel.from_xml_string(xml), Mount(camera="c", max_range=5))
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_ground_plane_gives_each_return_its_height_over_the_floor(name):
+    scene = make_scene(name)
+    s = RangeSensor(scene.model, scene.mount)
+    plane = np.array(s.ground_plane(scene.model, scene.ground_geoms[0]))
+    assert np.isclose(np.linalg.norm(plane[:3]), 1.0)
+    hit = s.cast(scene.pose(scene.sample_task(np.random.default_rng(0))[0]))
+    pts = s.to_points(hit.dist)[hit.dist >= 0]
+    floor = np.isin(hit.geom[hit.dist >= 0], scene.ground_geoms)
+    height = pts @ plane[:3] + plane[3]
+    world_z = s.sensor_to_world(pts)[:, 2]
+    np.testing.assert_allclose(height, world_z - scene.model.geom_pos[scene.ground_geoms[0], 2], atol=1e-5)
+    assert np.abs(height[floor]).max() < 1e-4 and (height[~floor] > -1e-4).all()
+    with pytest.raises(ValueError, match="not a plane"):
+        s.ground_plane(scene.model, int(np.flatnonzero(scene.model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)[0]))

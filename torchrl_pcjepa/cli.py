@@ -83,7 +83,7 @@ def _cmd_train(args) -> None:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
                            ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
                            ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth"),
-                           ("--encoder-from", "encoder_from")):
+                           ("--encoder-from", "encoder_from"), ("--min-height", "min_height")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -96,6 +96,11 @@ def _cmd_train(args) -> None:
             cfg.encoder = dataclasses.replace(cfg.encoder, tokens=args.tokens)
         if args.predictor_depth is not None:
             cfg.predictor = dataclasses.replace(cfg.predictor, depth=args.predictor_depth)
+        if args.min_height is not None:
+            if not args.min_height >= 0:
+                raise SystemExit(f"--min-height must be a height in metres >= 0, got {args.min_height}")
+            cfg.encoder = dataclasses.replace(cfg.encoder, ground=_ground_plane(args.data),
+                                              min_height=args.min_height)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
         if getattr(args, name) is not None:
@@ -105,6 +110,16 @@ def _cmd_train(args) -> None:
                 monitor_episodes=args.monitor_episodes, token_cache=args.token_cache,
                 encoder_from=args.encoder_from)
     print(train_summary(row, Path(args.out), args.monitor_episodes))
+
+
+def _ground_plane(data) -> tuple[float, float, float, float]:
+    """The ground plane of a dataset's scene in the frame of the sensor it was cast with."""
+    from envs import make_scene
+    from torchrl_pcjepa.data.dataset import open_dataset
+
+    ds = open_dataset(data)
+    scene = make_scene(ds.meta.scene)
+    return ds.sensor(scene.model).ground_plane(scene.model, scene.ground_geoms[0])
 
 
 def train_summary(row: dict, out: Path, monitor_episodes: int) -> str:
@@ -347,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "batch encodes fewer clouds (None: the preset's, 1: independent windows)")
     t.add_argument("--tokens", type=COUNT, default=None,
                    help="point models: FPS centres per cloud (None: the preset's; the paper's are in docs/models.md)")
+    t.add_argument("--min-height", dest="min_height", type=float, default=None,
+                   help="point models: drop the returns less than this many metres above the scene's "
+                   "ground plane before tokenizing (None: every return, as the paper; docs/models.md)")
     t.add_argument("--frozen-encoder", dest="frozen_encoder", action="store_const", const=True, default=None,
                    help="point models: train only the predictor, on latents of the --init-from model's frozen "
                    "encoder, cached once under OUT/latents (a step costs milliseconds, not seconds)")

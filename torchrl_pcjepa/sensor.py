@@ -210,6 +210,29 @@ class RangeSensor:
         """The point cloud ``(H·W, 3)`` float32 in the sensor frame for a geometry posed in ``data``."""
         return self.to_points(self.cast(data).dist)
 
+    def ground_plane(self, model: mujoco.MjModel, geom: int) -> tuple[float, float, float, float]:
+        """The plane of the ``plane``-type ``geom`` in the sensor frame as ``(n, d)``: a point ``p``
+        lies ``n·p + d`` metres above it (``n`` the unit normal, up), the form of
+        :attr:`EncoderConfig.ground <torchrl_pcjepa.models.config.EncoderConfig.ground>`.
+
+        Examples:
+            >>> from envs import make_scene
+            >>> scene = make_scene("pusht")
+            >>> sensor = RangeSensor(scene.model, scene.mount)
+            >>> n_d = np.array(sensor.ground_plane(scene.model, scene.ground_geoms[0]))
+            >>> above = sensor.world_to_sensor(np.array([0.3, -0.2, 0.15]))  # 15 cm over the table
+            >>> round(float(n_d[:3] @ above + n_d[3]), 6)
+            0.15
+        """
+        if model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_PLANE:
+            raise ValueError(f"geom {geom} is not a plane; the ground must be a MuJoCo plane geom")
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        point, normal = data.geom_xpos[geom], data.geom_xmat[geom].reshape(3, 3)[:, 2]
+        n = normal @ self.rotation  # a direction: rotate only
+        d = -float(n @ self.world_to_sensor(point))
+        return (*(float(x) for x in n), d)
+
     def world_to_sensor(self, points: np.ndarray) -> np.ndarray:
         """World points ``(..., 3)`` into the sensor frame."""
         return (np.asarray(points) - self.origin) @ self.rotation

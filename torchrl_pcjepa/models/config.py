@@ -61,6 +61,13 @@ class EncoderConfig:
     fourier_bands: int = 32
     wavelengths: tuple[float, float] = (2.0, 0.013)
     latent: int = 192
+    # Ground removal before tokenizing, as a LiDAR pipeline segments the floor away: returns less
+    # than ``min_height`` metres above the plane ``ground`` = (n, d) of the sensor frame (a point p
+    # lies n·p + d above it; RangeSensor.ground_plane) become misses. None: every return is
+    # tokenized, as in the paper. On Push-T 97 % of the returns are floor and the FPS centres fall
+    # on it; above 3 cm only the T and the pusher remain (docs/models.md).
+    ground: tuple[float, float, float, float] | None = None
+    min_height: float = 0.0
 
 
 @dataclass

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from torchrl_pcjepa.models.config import EncoderConfig
-from torchrl_pcjepa.models.grouping import group
+from torchrl_pcjepa.models.grouping import drop_low, group
 
 __all__ = ["PointEncoder", "fourier_features", "Block"]
 
@@ -104,7 +104,10 @@ class PointEncoder(nn.Module):
         seed = self.eval_seed if not self.training else int(self.calls) + 1
         if self.training:
             self.calls += 1
-        centres, groups = group(cloud.detach().float().cpu(), c.tokens, c.radius, c.group_size, seed,
+        points = cloud.detach().float().cpu()
+        if c.ground is not None:
+            points = drop_low(points, c.ground, c.min_height)
+        centres, groups = group(points, c.tokens, c.radius, c.group_size, seed,
                                 random_start=self.training and self.random_fps)
         centres, groups = centres.to(cloud.device), groups.to(cloud.device)
         offsets = (groups - centres.unsqueeze(-2)) / c.scale

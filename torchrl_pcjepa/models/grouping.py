@@ -26,7 +26,7 @@ from torch import Tensor
 
 from torchrl_pcjepa.sensor import SENTINEL
 
-__all__ = ["pack_valid", "farthest_point_sample", "ball_query", "group", "point_keys",
+__all__ = ["pack_valid", "drop_low", "farthest_point_sample", "ball_query", "group", "point_keys",
            "reference_fps", "reference_ball_query"]
 
 # splitmix64 constants, as the signed int64 values of the same bits (torch has no uint64 shifts)
@@ -322,6 +322,28 @@ def ball_query(points: Tensor, lengths: Tensor, centres: Tensor, radius: float, 
 
 # --------------------------------------------------------------------------------------------------
 # the whole grouping stage
+
+
+def drop_low(clouds: Tensor, plane: tuple[float, float, float, float], min_height: float) -> Tensor:
+    """The clouds with every return less than ``min_height`` above ``plane`` = (n, d) turned into a
+    miss (``n·p + d`` is a point's height over the plane; see ``RangeSensor.ground_plane``).
+
+    Raises ``ValueError`` naming the cloud where no return stands that high, since an empty cloud
+    has nothing to tokenize.
+
+    Examples:
+        >>> c = torch.tensor([[[0., 0., 0.01], [1., 1., 0.2], [-1., -1., -1.]]])
+        >>> drop_low(c, (0., 0., 1., 0.), 0.03).tolist()
+        [[[-1.0, -1.0, -1.0], [1.0, 1.0, 0.20000000298023224], [-1.0, -1.0, -1.0]]]
+    """
+    normal = torch.tensor(plane[:3], dtype=clouds.dtype, device=clouds.device)
+    hit = (clouds != SENTINEL).any(-1)
+    low = hit & (clouds @ normal + plane[3] < min_height)
+    kept = (hit & ~low).sum(-1).reshape(-1)
+    if not kept.all():
+        raise ValueError(f"no return {min_height} m or more above the ground in cloud "
+                         f"{int(torch.argmin(kept))}: ground removal left nothing to tokenize")
+    return torch.where(low.unsqueeze(-1), torch.full_like(clouds, SENTINEL), clouds)
 
 
 def group(clouds: Tensor, k: int, radius: float, n_samples: int = 32,
