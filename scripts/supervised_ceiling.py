@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 from torchrl_pcjepa.analysis.probe import episode_splits, probe_rows, property_values, r2_score
-from torchrl_pcjepa.cli import _ground_plane
 from torchrl_pcjepa.data.dataset import open_dataset, ranges_to_cloud
 from torchrl_pcjepa.models.config import preset
 from torchrl_pcjepa.models.encoder import PointEncoder
@@ -54,7 +53,7 @@ def main() -> None:
     if args.tokens is not None:
         cfg = dataclasses.replace(cfg, tokens=args.tokens)
     if args.min_height is not None:
-        cfg = dataclasses.replace(cfg, ground=_ground_plane(args.data), min_height=args.min_height)
+        cfg = dataclasses.replace(cfg, ground=ds.ground_plane(), min_height=args.min_height)
     encoder, head = PointEncoder(cfg), torch.nn.Linear(cfg.latent, y.shape[1])
     opt = torch.optim.AdamW([*encoder.parameters(), *head.parameters()], args.lr)
     directions = ds.directions()

@@ -78,7 +78,8 @@ def _cmd_train(args) -> None:
     from torchrl_pcjepa.models.token_wm import TOKEN_KINDS, token_preset
     from torchrl_pcjepa.train import train
 
-    meta = open_dataset(args.data).meta
+    ds = open_dataset(args.data)
+    meta = ds.meta
     if args.model in TOKEN_KINDS:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
                            ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
@@ -99,7 +100,7 @@ def _cmd_train(args) -> None:
         if args.min_height is not None:
             if not args.min_height >= 0:
                 raise SystemExit(f"--min-height must be a height in metres >= 0, got {args.min_height}")
-            cfg.encoder = dataclasses.replace(cfg.encoder, ground=_ground_plane(args.data),
+            cfg.encoder = dataclasses.replace(cfg.encoder, ground=ds.ground_plane(),
                                               min_height=args.min_height)
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
@@ -110,16 +111,6 @@ def _cmd_train(args) -> None:
                 monitor_episodes=args.monitor_episodes, token_cache=args.token_cache,
                 encoder_from=args.encoder_from)
     print(train_summary(row, Path(args.out), args.monitor_episodes))
-
-
-def _ground_plane(data) -> tuple[float, float, float, float]:
-    """The ground plane of a dataset's scene in the frame of the sensor it was cast with."""
-    from envs import make_scene
-    from torchrl_pcjepa.data.dataset import open_dataset
-
-    ds = open_dataset(data)
-    scene = make_scene(ds.meta.scene)
-    return ds.sensor(scene.model).ground_plane(scene.model, scene.ground_geoms[0])
 
 
 def train_summary(row: dict, out: Path, monitor_episodes: int) -> str:

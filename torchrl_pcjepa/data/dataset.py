@@ -291,6 +291,14 @@ class Dataset:
             raise DatasetError(f"{self.folder}: the rebuilt sensor's rays differ from the recorded ones")
         return sensor
 
+    def ground_plane(self) -> tuple[float, float, float, float]:
+        """The scene's ground plane in the frame of this dataset's sensor, as ``(n, d)`` (a point
+        ``p`` stands ``n·p + d`` above it; :meth:`RangeSensor.ground_plane`)."""
+        from envs import make_scene
+
+        scene = make_scene(self.scene)
+        return self.sensor(scene.model).ground_plane(scene.model, scene.ground_geoms[0])
+
     def directions(self) -> torch.Tensor:
         """Sensor-frame ray directions ``(N, 3)``, rebuilt from the sensor configuration."""
         from envs import make_scene
