@@ -332,9 +332,9 @@ def drop_low(clouds: Tensor, plane: tuple[float, float, float, float], min_heigh
     has nothing to tokenize.
 
     Examples:
-        >>> c = torch.tensor([[[0., 0., 0.01], [1., 1., 0.2], [-1., -1., -1.]]])
+        >>> c = torch.tensor([[[0., 0., 0.01], [1., 1., 0.25], [-1., -1., -1.]]])  # floor, box, miss
         >>> drop_low(c, (0., 0., 1., 0.), 0.03).tolist()
-        [[[-1.0, -1.0, -1.0], [1.0, 1.0, 0.20000000298023224], [-1.0, -1.0, -1.0]]]
+        [[[-1.0, -1.0, -1.0], [1.0, 1.0, 0.25], [-1.0, -1.0, -1.0]]]
     """
     normal = torch.tensor(plane[:3], dtype=clouds.dtype, device=clouds.device)
     hit = (clouds != SENTINEL).any(-1)
