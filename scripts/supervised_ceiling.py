@@ -9,6 +9,13 @@ A property this reaches and a self-supervised model's probe does not is missing 
 because its objective did not ask for it, not because the tokenizer or trunk cannot carry it. Every
 ``--every``-th frame of each episode enters, as in the probe; a few hundred steps, not convergence:
 the numbers are a lower bound on what the architecture can hold.
+
+The head reads the latent planning uses (the encoder and its projector, ``PointJEPA.encode``).
+``--out CARD`` saves that model, its projector's statistics recomputed on the training frames and
+its predictor untrained, so that a predictor stage (``pcjepa train --frozen-encoder --init-from
+CARD``, the same ``--tokens`` and ``--min-height``) and ``pcjepa eval`` ask whether a latent that
+holds the state plans: it separates what the encoder lacks from what the predictor and planner do.
+Such a model used the simulator's state to train; it is a diagnostic, not a Point-LeWM.
 """
 
 from __future__ import annotations
@@ -21,8 +28,9 @@ import torch
 
 from torchrl_pcjepa.analysis.probe import episode_splits, probe_rows, property_values, r2_score
 from torchrl_pcjepa.data.dataset import open_dataset, ranges_to_cloud
+from torchrl_pcjepa.models.checkpoint import save_world_model
 from torchrl_pcjepa.models.config import preset
-from torchrl_pcjepa.models.encoder import PointEncoder
+from torchrl_pcjepa.models.jepa import PointJEPA
 from torchrl_pcjepa.progress import progress_bar
 
 
@@ -36,6 +44,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--every", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="save the encoder as a model card (predictor untrained)")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     ds = open_dataset(args.data)
@@ -49,13 +58,18 @@ def main() -> None:
     mean, std = y[train].mean(0), np.where(y[train].std(0) > 0, y[train].std(0), 1.0)
     target = torch.tensor((y - mean) / std, dtype=torch.float32)
 
-    cfg = preset("cpu", ds.scene).encoder
+    # The configuration `pcjepa train --tokens T --min-height H` builds, so a stage can --init-from it.
+    model_cfg = preset("cpu", ds.scene, action_size=ds.meta.action_dim)
+    cfg = model_cfg.encoder
     if args.tokens is not None:
         cfg = dataclasses.replace(cfg, tokens=args.tokens)
     if args.min_height is not None:
         cfg = dataclasses.replace(cfg, ground=ds.ground_plane(), min_height=args.min_height)
-    encoder, head = PointEncoder(cfg), torch.nn.Linear(cfg.latent, y.shape[1])
-    opt = torch.optim.AdamW([*encoder.parameters(), *head.parameters()], args.lr)
+    model_cfg.encoder = cfg
+    model = PointJEPA(model_cfg)
+    head = torch.nn.Linear(cfg.latent, y.shape[1])
+    opt = torch.optim.AdamW([*model.encoder.parameters(), *model.projector.parameters(), *head.parameters()],
+                            args.lr)
     directions = ds.directions()
 
     def clouds(idx):
@@ -65,20 +79,31 @@ def main() -> None:
     bar = progress_bar(range(args.steps), desc="supervised encoder", unit="step")
     for _ in bar:
         batch = rng.choice(train, args.batch_size)
-        loss = torch.nn.functional.mse_loss(head(encoder(clouds(batch))), target[batch])
+        loss = torch.nn.functional.mse_loss(head(model.encode(clouds(batch))), target[batch])
         opt.zero_grad()
         loss.backward()
         opt.step()
         bar.set_postfix(loss=f"{loss.item():.3f}")
-    encoder.eval()
     with torch.no_grad():
-        pred = torch.cat([head(encoder(clouds(test[i:i + 128]))) for i in range(0, len(test), 128)]).numpy()
+        # The projector's BatchNorm: statistics of the final weights, a plain average over 8 batches.
+        for bn in model.projector.modules():
+            if isinstance(bn, torch.nn.modules.batchnorm._BatchNorm):
+                bn.reset_running_stats()
+                bn.momentum = None
+        for _ in range(8):
+            model.encode(clouds(rng.choice(train, args.batch_size)))
+        model.eval()
+        pred = torch.cat([head(model.encode(clouds(test[i:i + 128]))) for i in range(0, len(test), 128)]).numpy()
     truth = target[test].numpy()
     print(f"{ds.scene}: encoder of {cfg.tokens} tokens, min height {cfg.min_height if cfg.ground else None}, "
           f"{args.steps} steps of {args.batch_size} frames; test R² on {len(test)} frames of held-out episodes")
     print("\n| property | R² |\n|---|---|")
     for n, a, b in zip(names, dims[:-1], dims[1:]):
         print(f"| {n} | {r2_score(truth[:, a:b], pred[:, a:b]):.3f} |")
+    if args.out is not None:
+        card = save_world_model(args.out, model, ds.meta.action_mean, ds.meta.action_std, step=args.steps,
+                                dataset=str(ds.folder), supervised_state=names)
+        print(f"saved {card} (encoder trained on the state; predictor untrained)")
 
 
 if __name__ == "__main__":

@@ -484,3 +484,26 @@ def test_raised_tokens_read_the_two_room_agent_better_than_all_tokens(tmp_path):
     assert run.returncode == 0, run.stderr
     every, raised = (float(v) for v in re.findall(r"\| (?:every token|tokens with [^|]+) \| (-?[0-9.]+) \|", run.stdout))
     assert raised > 0.4 and raised > every + 0.2, run.stdout
+
+
+def test_the_supervised_encoder_saves_a_card_a_predictor_stage_starts_from(tmp_path):
+    """`supervised_ceiling.py --out` writes a model whose latent is the one its head read; a frozen-
+    encoder stage starts from it and keeps that encoder, so the planner can be asked about it."""
+    from torchrl_pcjepa.data.collect import collect
+    from torchrl_pcjepa.train import train
+
+    collect("reacher", 6, tmp_path / "data", workers=2, max_steps=40, progress=False)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "supervised_ceiling.py"
+    run = subprocess.run([sys.executable, str(script), "--data", str(tmp_path / "data"), "--steps", "2",
+                          "--batch-size", "8", "--every", "2", "--out", str(tmp_path / "sup")],
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    assert "| fingertip position |" in run.stdout
+    saved = load_world_model(tmp_path / "sup.json")
+    assert saved.card["step"] == 2 and "fingertip position" in saved.card["supervised_state"]
+    cfg = saved.model.cfg
+    cfg.train.frozen_encoder, cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size = True, 1, 1, 4
+    train(cfg, tmp_path / "data", tmp_path / "stage", init_from=tmp_path / "sup.json", progress=False,
+          monitor_pairs=0, monitor_episodes=0)
+    before, after = saved.model.state_dict(), load_world_model(tmp_path / "stage" / "model.json").model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith(("encoder.", "projector.")))
