@@ -488,7 +488,8 @@ def test_raised_tokens_read_the_two_room_agent_better_than_all_tokens(tmp_path):
 
 def test_the_supervised_encoder_saves_a_card_a_predictor_stage_starts_from(tmp_path):
     """`supervised_ceiling.py --out` writes a model whose latent is the one its head read; a frozen-
-    encoder stage starts from it and keeps that encoder, so the planner can be asked about it."""
+    encoder stage starts from it and keeps that encoder, so the planner can be asked about it, and
+    every card trained from it says that its latent was fitted to the state, also after a resume."""
     from torchrl_pcjepa.data.collect import collect
     from torchrl_pcjepa.train import train
 
@@ -502,8 +503,15 @@ def test_the_supervised_encoder_saves_a_card_a_predictor_stage_starts_from(tmp_p
     saved = load_world_model(tmp_path / "sup.json")
     assert saved.card["step"] == 2 and "fingertip position" in saved.card["supervised_state"]
     cfg = saved.model.cfg
-    cfg.train.frozen_encoder, cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size = True, 1, 1, 4
+    cfg.train.frozen_encoder, cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size = True, 2, 1, 4
     train(cfg, tmp_path / "data", tmp_path / "stage", init_from=tmp_path / "sup.json", progress=False,
-          monitor_pairs=0, monitor_episodes=0)
-    before, after = saved.model.state_dict(), load_world_model(tmp_path / "stage" / "model.json").model.state_dict()
+          monitor_pairs=0, monitor_episodes=0, max_steps=1)
+    stage = load_world_model(tmp_path / "stage" / "model.json")
+    before, after = saved.model.state_dict(), stage.model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith(("encoder.", "projector.")))
+    assert stage.card["supervised_state"] == saved.card["supervised_state"]
+    # the resumed run's cards, with no --init-from given, still say so
+    train(cfg, tmp_path / "data", tmp_path / "stage", resume=True, progress=False, monitor_pairs=0,
+          monitor_episodes=0)
+    resumed = load_world_model(tmp_path / "stage" / "model.json").card
+    assert resumed["step"] == 2 and resumed["supervised_state"] == saved.card["supervised_state"]

@@ -185,6 +185,16 @@ def _load_encoder(model: torch.nn.Module, init, cfg, name) -> None:
     model.projector.load_state_dict(init.model.projector.state_dict())
 
 
+# Card entries that say how a loaded encoder's latent was learnt (scripts/supervised_ceiling.py
+# writes "supervised_state"): every model trained from that encoder carries them, so a card never
+# hides that its latent was fitted to the simulator's state.
+INHERITED = ("supervised_state",)
+
+
+def _lineage(card: dict) -> dict:
+    return {k: card[k] for k in INHERITED if k in card}
+
+
 def _score(row: dict) -> tuple:
     """Checkpoints rank by simulated planning success, then by open-loop error (lower is better)."""
     return (row.get("success", 0.0), -row.get("open_loop_error", math.inf))
@@ -245,10 +255,15 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         raise ValueError("--encoder-from starts a point model's encoder; a token model's grid is not learnt")
     # With --resume the run's own state wins; --init-from (or --encoder-from) applies when there is
     # none yet, so one command both starts a continuation and resumes it after a kill.
+    lineage = {} if saved is None else saved.get("lineage", {})
     if init_from is not None and saved is None:
-        _load_init(model, load_world_model(init_from), cfg, frozen, init_from)
+        init = load_world_model(init_from)
+        _load_init(model, init, cfg, frozen, init_from)
+        lineage = _lineage(init.card)
     if encoder_from is not None and saved is None:
-        _load_encoder(model, load_world_model(encoder_from), cfg, encoder_from)
+        init = load_world_model(encoder_from)
+        _load_encoder(model, init, cfg, encoder_from)
+        lineage = _lineage(init.card)
     if saved is not None:
         # Through from_dict, so that a run saved before a setting existed compares with its default.
         if config_from_dict(saved["config"]).to_dict() != cfg.to_dict():
@@ -343,7 +358,7 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
                 if best is None or _score(row) > best:
                     best = _score(row)
                     save_world_model(out / "best", calib, *stats, step=step, dataset=str(ds.folder),
-                                     planning=_planning(row))
+                                     planning=_planning(row), **lineage)
             if rank == 0:
                 with open(log_path, "a") as f:
                     f.write(json.dumps(row) + "\n")
@@ -351,7 +366,7 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
             rngs = _gather((windows.sampler.generator.get_state(), torch.get_rng_state()), world)
             if rank == 0:
                 _checkpoint(out, model, calib or calibrated(model, windows), opt, sched, rngs, ds, cfg,
-                            step, best)
+                            step, best, lineage)
     bar.close()
     if world > 1:
         dist.barrier()
@@ -426,11 +441,11 @@ def _drop_rows_after(log_path: Path, step: int) -> None:
     atomic_write(log_path, lambda tmp: tmp.write_text("".join(kept)))
 
 
-def _checkpoint(out, model, calib, opt, sched, rngs, ds, cfg, step, best) -> None:
+def _checkpoint(out, model, calib, opt, sched, rngs, ds, cfg, step, best, lineage) -> None:
     save_world_model(out / "model", calib, ds.meta.action_mean, ds.meta.action_std,
-                     step=step, dataset=str(ds.folder))
+                     step=step, dataset=str(ds.folder), **lineage)
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "rngs": rngs, "step": step,
              "encoder_calls": int(model.encoder.calls) if isinstance(model, PointJEPA) else 0,
-             "config": cfg.to_dict(), "best": None if best is None else list(best)}
+             "config": cfg.to_dict(), "best": None if best is None else list(best), "lineage": lineage}
     atomic_write(out / "trainer.pt", lambda tmp: torch.save(state, tmp))
