@@ -15,7 +15,8 @@ The head reads the latent planning uses (the encoder and its projector, ``PointJ
 its predictor untrained, so that a predictor stage (``pcjepa train --frozen-encoder --init-from
 CARD``, the same ``--tokens`` and ``--min-height``) and ``pcjepa eval`` ask whether a latent that
 holds the state plans: it separates what the encoder lacks from what the predictor and planner do.
-Such a model used the simulator's state to train; it is a diagnostic, not a Point-LeWM.
+Such a model used the simulator's state to train; it is a diagnostic, not a Point-LeWM, and its
+card, like every card trained from it, names the properties it was fitted to (``supervised_state``).
 """
 
 from __future__ import annotations
