@@ -11,9 +11,12 @@ with every candidate played in the simulator instead of the predictor, scored by
 
 Printed: per cost, the share of pairs whose final plan reaches the goal on the way (the scene's
 success rule, as a protocol episode ends) and the median final target distance, beside the data's
-own actions and the start. One open-loop plan per pair, where the protocol replans after 25 steps:
-what a perfect predictor would reach, not the protocol's rate. A latent cost that the ``target`` row
-solves and the ``latent`` row does not caps every predictor trained on that encoder.
+own actions and the start. By default one open-loop plan per pair; ``--replans 2`` plays the
+protocol's budget (a plan of 25 steps, then a second from where it ended), and with the protocol's
+search (``--samples 300 --iterations 30 --elites 30``) the ``target`` row is the rate a perfect
+model would reach on these pairs, the ceiling of the protocol itself (``--costs target``: no
+raycasts, about half a minute a Push-T plan). A latent cost that the ``target`` row solves and the
+``latent`` row does not caps every predictor trained on that encoder.
 """
 
 from __future__ import annotations
@@ -49,6 +52,12 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--elites", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--replans", type=int, default=1,
+                    help="plans per pair, each played whole before the next: the protocol's budget of "
+                         "50 env steps is 2")
+    ap.add_argument("--costs", nargs="+", choices=("latent", "target"), default=("latent", "target"),
+                    help="the costs to search on; `target` alone skips the raycasts, so the protocol's "
+                         "300 x 30 search costs seconds a pair")
     args = ap.parse_args()
     wm, env, pairs = load_pairs(args.ckpt, args.data, args.pairs, args.seed)
     model = wm.model
@@ -56,7 +65,7 @@ def main() -> None:
     latent = LatentEnv(model, wm.action_mean, wm.action_std)
     gen = torch.Generator().manual_seed(args.seed)
     shape = (offset // fs, fs * len(wm.action_mean))
-    out = {"latent": [], "target": []}
+    out = {name: [] for name in args.costs}
     data_reached, data_dist, start_dist = [], [], []
     for i in progress_bar(range(len(pairs.rows)), desc="pairs", unit="pair"):
         start, goal = pairs.start_state[i], pairs.goal_state[i]
@@ -64,30 +73,38 @@ def main() -> None:
         with torch.no_grad():
             zg = model.encode(pairs.goal_cloud[i][None])[0]
 
-        def outcomes(plans):
-            raw = latent.raw_actions(plans).reshape(len(plans), offset, -1).numpy()  # as the env gets them
-            return [play(env, start, goal, a) for a in raw]
+        def raw(plans):  # as the env gets them
+            return latent.raw_actions(plans).reshape(len(plans), offset, -1).numpy()
 
-        def latent_cost(plans):
-            with torch.no_grad():
-                z = model.encode(torch.stack([c for c, _, _ in outcomes(plans)]))
-            return (z - zg).square().sum(-1).numpy()
+        def cost(name, played):
+            def score(plans):  # each candidate replayed from the start after the steps already played,
+                # as a state without the block's velocity would not restore the scene
+                finals = [play(env, start, goal, np.concatenate([played, a]), sense=name == "latent")
+                          for a in raw(plans)]
+                if name == "target":
+                    return np.array([np.linalg.norm(t - goal_target) for _, t, _ in finals])
+                with torch.no_grad():
+                    z = model.encode(torch.stack([c for c, _, _ in finals]))
+                return (z - zg).square().sum(-1).numpy()
+            return score
 
-        def target_cost(plans):
-            return np.array([np.linalg.norm(t - goal_target) for _, t, _ in outcomes(plans)])
-
-        for name, score in (("latent", latent_cost), ("target", target_cost)):
-            plan = simulated_cem(score, shape, args.samples, args.iterations, args.elites, gen)
-            _, t, reached = outcomes(plan[None])[0]
+        for name in out:
+            played = np.zeros((0, len(wm.action_mean)), np.float32)
+            for _ in range(args.replans):  # plan, play the whole plan, replan from where it ended
+                plan = simulated_cem(cost(name, played), shape, args.samples, args.iterations, args.elites, gen)
+                played = np.concatenate([played, raw(plan[None])[0]])
+                _, t, reached = play(env, start, goal, played, sense=False)
+                if reached:
+                    break
             out[name].append((reached, float(np.linalg.norm(t - goal_target))))
-        _, t, reached = play(env, start, goal, pairs.raw_actions[i].numpy())
+        _, t, reached = play(env, start, goal, pairs.raw_actions[i].numpy(), sense=False)
         data_reached.append(reached)
         data_dist.append(float(np.linalg.norm(t - goal_target)))
         start_dist.append(float(np.linalg.norm(env.target_of(start) - goal_target)))
 
     n = len(pairs.rows)
     print(f"\n{wm.scene}, {n} pairs, CEM in the simulator ({args.samples} samples x {args.iterations} "
-          f"iterations, top {args.elites}, one open-loop plan of {offset} steps):")
+          f"iterations, top {args.elites}, {args.replans} plan(s) of {offset} steps):")
     print("| cost | goal reached % | median final target distance |")
     print("|---|---|---|")
     for name, rows in out.items():

@@ -52,15 +52,17 @@ def load_pairs(ckpt, data, n_pairs: int, seed: int):
     return wm, make_env(wm.scene, seed=0), pairs
 
 
-def play(env, start: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, np.ndarray, bool]:
-    """The final scan and target after ``actions (T, A)`` from ``start``, and whether the goal was
-    reached on the way (where a protocol episode would have ended)."""
+def play(env, start: np.ndarray, goal: np.ndarray, actions: np.ndarray,
+         sense: bool = True) -> tuple[torch.Tensor | None, np.ndarray, bool]:
+    """The final scan (``None`` without ``sense``: a cost on the target needs no raycast) and target
+    after ``actions (T, A)`` from ``start``, and whether the goal was reached on the way (where a
+    protocol episode would have ended)."""
     env.scene.reset_to(start, goal)
     reached = False
     for a in actions:
         reached |= env.scene.step(a.astype(np.float32))
     final = env.scene.get_state()
-    return env.cloud_of(final), env.target_of(final), reached
+    return (env.cloud_of(final) if sense else None), env.target_of(final), reached
 
 
 def main() -> None:
