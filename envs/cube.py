@@ -210,6 +210,10 @@ class Cube(Scene):
         s, g = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
         return bool(np.linalg.norm(s[CUBE_POS] - g[CUBE_POS]) <= SUCCESS_M)
 
+    def success_margin(self, state, goal_state) -> float:
+        s, g = np.asarray(state, np.float64), np.asarray(goal_state, np.float64)
+        return float(np.linalg.norm(s[CUBE_POS] - g[CUBE_POS]) / SUCCESS_M)
+
     def target_world(self, state):
         s = self.check_state(state)
         return s[CUBE_POS].reshape(1, 3).copy(), np.zeros((0, 3))

@@ -311,6 +311,12 @@ class PushT(Scene):
         close = np.linalg.norm(g[:4] - s[:4]) < SUCCESS_PX
         return bool(close and abs(float(wrap_angle(g[4] - s[4]))) < SUCCESS_ANGLE)
 
+    def success_margin(self, state, goal_state) -> float:
+        s = self.check_state(state)
+        g = self.check_state(goal_state, "goal_state")
+        return max(float(np.linalg.norm(g[:4] - s[:4])) / SUCCESS_PX,
+                   abs(float(wrap_angle(g[4] - s[4]))) / SUCCESS_ANGLE)
+
     def target_world(self, state):
         s = self.check_state(state)
         (ax, ay), (bx, by) = px_to_world([s[0:2], s[2:4]])

@@ -124,6 +124,11 @@ class Reacher3D(Scene):
         g = self.check_state(goal_state, "goal_state")
         return bool(np.all(np.abs(s[:2] - g[:2]) < SUCCESS_RAD))
 
+    def success_margin(self, state, goal_state) -> float:
+        s = self.check_state(state)
+        g = self.check_state(goal_state, "goal_state")
+        return float(np.abs(s[:2] - g[:2]).max() / SUCCESS_RAD)
+
     def target_world(self, state):
         data = self.pose(state)
         points = np.stack([data.xpos[self._hand], data.xpos[self._finger]]).astype(np.float64)

@@ -198,6 +198,12 @@ class Scene(abc.ABC):
         """The scene's success rule comparing a state with a goal state."""
 
     @abc.abstractmethod
+    def success_margin(self, state: np.ndarray, goal_state: np.ndarray) -> float:
+        """How far ``state`` is from meeting the success rule, in units of its tolerances: the largest
+        ratio of an error to its tolerance, so the rule holds below 1 (Cube: at 1 too). A graded
+        form of :meth:`success` that a search can descend (``scripts/oracle_plan.py --costs margin``)."""
+
+    @abc.abstractmethod
     def target_world(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The 3-D target of ``state`` in the world frame: ``(points (k, 3), directions (m, 3))``.
 

@@ -159,6 +159,9 @@ class TwoRoom(Scene):
     def success(self, state, goal_state) -> bool:
         return bool(np.linalg.norm(np.asarray(state) - np.asarray(goal_state)) < SUCCESS_PX)
 
+    def success_margin(self, state, goal_state) -> float:
+        return float(np.linalg.norm(np.asarray(state) - np.asarray(goal_state)) / SUCCESS_PX)
+
     def target_world(self, state):
         xy = px_to_world(self.check_state(state))
         return np.array([[xy[0], xy[1], 0.06]]), np.zeros((0, 3))

@@ -5,7 +5,9 @@ with every candidate played in the simulator instead of the predictor, scored by
 - ``latent``: the squared distance of the encoded final scan to the goal's latent (the model's
   planning cost with a perfect predictor);
 - ``target``: the distance of the final 3-D target to the goal's (docs/goals.md), a cost that
-  leads to the goal, which checks that the search's budget suffices:
+  leads to the goal, which checks that the search's budget suffices;
+- ``margin``: the scene's success margin (each error of its success rule over its tolerance, the
+  largest; the rule holds under 1), the cost that asks exactly what the protocol scores:
 
     python scripts/oracle_plan.py checkpoints/pusht-point-lewm-cpu.json --data data/pusht
 
@@ -13,9 +15,9 @@ Printed: per cost, the share of pairs whose final plan reaches the goal on the w
 success rule, as a protocol episode ends) and the median final target distance, beside the data's
 own actions and the start. By default one open-loop plan per pair; ``--replans 2`` plays the
 protocol's budget (a plan of 25 steps, then a second from where it ended), and with the protocol's
-search (``--samples 300 --iterations 30 --elites 30``) the ``target`` row is the rate a perfect
-model would reach on these pairs, the ceiling of the protocol itself (``--costs target``: no
-raycasts, about half a minute a Push-T plan). A latent cost that the ``target`` row solves and the
+search (``--samples 300 --iterations 30 --elites 30``) the ``margin`` row is about the rate a
+perfect model would reach on these pairs, the ceiling of the protocol itself (``--costs target
+margin``: no raycasts, about half a minute a Push-T plan). A latent cost that the ``target`` row solves and the
 ``latent`` row does not caps every predictor trained on that encoder.
 """
 
@@ -55,9 +57,11 @@ def main() -> None:
     ap.add_argument("--replans", type=int, default=1,
                     help="plans per pair, each played whole before the next: the protocol's budget of "
                          "50 env steps is 2")
-    ap.add_argument("--costs", nargs="+", choices=("latent", "target"), default=("latent", "target"),
-                    help="the costs to search on; `target` alone skips the raycasts, so the protocol's "
-                         "300 x 30 search costs seconds a pair")
+    ap.add_argument("--costs", nargs="+", choices=("latent", "target", "margin"),
+                    default=("latent", "target"),
+                    help="the costs to search on; `target` and `margin` (the scene's success margin: the "
+                         "largest error over its tolerance) need no raycasts, so the protocol's 300 x 30 "
+                         "search costs seconds to a minute a pair")
     args = ap.parse_args()
     wm, env, pairs = load_pairs(args.ckpt, args.data, args.pairs, args.seed)
     model = wm.model
@@ -79,8 +83,12 @@ def main() -> None:
         def cost(name, played):
             def score(plans):  # each candidate replayed from the start after the steps already played,
                 # as a state without the block's velocity would not restore the scene
-                finals = [play(env, start, goal, np.concatenate([played, a]), sense=name == "latent")
-                          for a in raw(plans)]
+                finals, margins = [], []
+                for a in raw(plans):
+                    finals.append(play(env, start, goal, np.concatenate([played, a]), sense=name == "latent"))
+                    margins.append(env.scene.success_margin(env.scene.get_state(), goal))
+                if name == "margin":
+                    return np.array(margins)
                 if name == "target":
                     return np.array([np.linalg.norm(t - goal_target) for _, t, _ in finals])
                 with torch.no_grad():

@@ -421,13 +421,14 @@ def test_oracle_plan_searches_in_the_simulator_and_replays_the_data_to_its_goal(
     assert row("the data's own actions")[0] == "100.0" and float(row("the data's own actions")[1]) < 0.02
     start = float(row("(the start)")[1])
     assert float(row("target")[1]) < start and row("latent")[0] in {"0.0", "50.0", "100.0"}
-    # The target cost alone needs no scan: the search runs without raycasts and reports only it.
+    # Costs on the state need no scan: the search runs without raycasts and reports only them.
     run = subprocess.run([sys.executable, str(script), str(reacher_ckpt), "--data", str(reacher_data),
                           "--pairs", "2", "--samples", "16", "--iterations", "2", "--elites", "4",
-                          "--costs", "target"],
+                          "--costs", "target", "margin", "--replans", "2"],
                          capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert run.returncode == 0, run.stderr
     assert "| latent |" not in run.stdout and float(row("target")[1]) < start
+    assert row("margin")[0] in {"0.0", "50.0", "100.0"}
 
 
 def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path):

@@ -28,6 +28,21 @@ def test_specs_hold(name, cube_env):
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
+def test_success_margin_is_under_one_exactly_where_the_success_rule_holds(name, cube_env, rng):
+    """A search descends the margin to meet the rule, so the two must agree on every state between
+    a goal and a start (Cube's rule includes its bound)."""
+    scene = _env(name, cube_env).scene
+    start, goal = scene.sample_task(rng)
+    outcomes = set()
+    for lam in np.linspace(0, 1, 201):
+        state = goal + lam * (start - goal)
+        margin, ok = scene.success_margin(state, goal), scene.success(state, goal)
+        assert ok == (margin <= 1 if name == "cube" else margin < 1), (lam, margin)
+        outcomes.add(ok)
+    assert outcomes == {True, False} and scene.success_margin(goal, goal) == 0
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
 def test_reset_to_a_recorded_state_round_trips(name, cube_env, rng):
     env = _env(name, cube_env)
     start, goal = env.scene.sample_task(rng)
