@@ -17,8 +17,8 @@ own actions and the start. By default one open-loop plan per pair; ``--replans 2
 protocol's budget (a plan of 25 steps, then a second from where it ended), and with the protocol's
 search (``--samples 300 --iterations 30 --elites 30``) the ``margin`` row is about the rate a
 perfect model would reach on these pairs, the ceiling of the protocol itself (``--costs target
-margin``: no raycasts, about half a minute a Push-T plan). A latent cost that the ``target`` row solves and the
-``latent`` row does not caps every predictor trained on that encoder.
+margin``: no raycasts, about half a minute a Push-T plan). A latent cost that the ``margin`` and
+``target`` rows solve and the ``latent`` row does not caps every predictor trained on that encoder.
 """
 
 from __future__ import annotations
