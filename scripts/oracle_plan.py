@@ -83,16 +83,15 @@ def main() -> None:
         def cost(name, played):
             def score(plans):  # each candidate replayed from the start after the steps already played,
                 # as a state without the block's velocity would not restore the scene
-                finals, margins = [], []
+                ends = []  # the final scan (latent), target distance (target) or margin (margin)
                 for a in raw(plans):
-                    finals.append(play(env, start, goal, np.concatenate([played, a]), sense=name == "latent"))
-                    margins.append(env.scene.success_margin(env.scene.get_state(), goal))
-                if name == "margin":
-                    return np.array(margins)
-                if name == "target":
-                    return np.array([np.linalg.norm(t - goal_target) for _, t, _ in finals])
+                    cloud, t, _ = play(env, start, goal, np.concatenate([played, a]), sense=name == "latent")
+                    ends.append(cloud if name == "latent" else float(np.linalg.norm(t - goal_target))
+                                if name == "target" else env.scene.success_margin(env.scene.get_state(), goal))
+                if name != "latent":
+                    return np.array(ends)
                 with torch.no_grad():
-                    z = model.encode(torch.stack([c for c, _, _ in finals]))
+                    z = model.encode(torch.stack(ends))
                 return (z - zg).square().sum(-1).numpy()
             return score
 
