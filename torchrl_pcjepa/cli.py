@@ -84,7 +84,8 @@ def _cmd_train(args) -> None:
         for flag, name in (("--fps-start", "fps_start"), ("--windows-per-clip", "windows_per_clip"),
                            ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
                            ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth"),
-                           ("--encoder-from", "encoder_from"), ("--min-height", "min_height")):
+                           ("--encoder-from", "encoder_from"), ("--min-height", "min_height"),
+                           ("--sigreg-weight", "sigreg_weight"), ("--sigreg-projections", "sigreg_projections")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -102,6 +103,12 @@ def _cmd_train(args) -> None:
                 raise SystemExit(f"--min-height must be a height in metres >= 0, got {args.min_height}")
             cfg.encoder = dataclasses.replace(cfg.encoder, ground=ds.ground_plane(),
                                               min_height=args.min_height)
+    for name in ("sigreg_weight", "sigreg_projections"):
+        if getattr(args, name) is not None:
+            if cfg.objective.kind != "sigreg":
+                raise SystemExit(f"--{name.replace('_', '-')} sets Point-LeWM's SIGReg term; "
+                                 f"{args.model} has no SIGReg")
+            setattr(cfg.objective, name, getattr(args, name))
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
         if getattr(args, name) is not None:
@@ -109,7 +116,7 @@ def _cmd_train(args) -> None:
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
                 max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
                 monitor_episodes=args.monitor_episodes, token_cache=args.token_cache,
-                encoder_from=args.encoder_from)
+                encoder_from=args.encoder_from, monitor_probe=args.monitor_probe)
     print(train_summary(row, Path(args.out), args.monitor_episodes))
 
 
@@ -144,11 +151,12 @@ def _cmd_train_goal(args) -> None:
 
 def _cmd_eval(args) -> None:
     from torchrl_pcjepa.evaluate import EvalConfig, evaluate, parse_seeds
+    from torchrl_pcjepa.paths import recorded_path
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner,
                      policy=args.policy, budget=args.budget, noise=args.noise, dropout=args.dropout,
                      scope=args.scope, goal=args.goal,
-                     goal_ckpt=None if args.goal_ckpt is None else str(Path(args.goal_ckpt).resolve()))
+                     goal_ckpt=None if args.goal_ckpt is None else recorded_path(args.goal_ckpt))
     if cfg.policy == "mpc" and args.ckpt is None:
         raise ValueError("--policy mpc needs --ckpt (a model.json); --policy random needs none")
     args.out = args.out or _eval_out(args)
@@ -367,6 +375,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "this many blocks, as CEM scores plans (None: the preset's 0, one-step targets only)")
     t.add_argument("--max-steps", type=COUNT, default=None,
                    help="stop after this many steps in all, keeping the learning-rate schedule of --epochs")
+    t.add_argument("--sigreg-weight", dest="sigreg_weight", type=float, default=None,
+                   help="point-lewm: weight of the SIGReg term (None: the paper's 0.09)")
+    t.add_argument("--sigreg-projections", dest="sigreg_projections", type=COUNT, default=None,
+                   help="point-lewm: random directions of the SIGReg statistic (None: the preset's; "
+                   "the paper's 1,024, the CPU preset's 256)")
+    t.add_argument("--monitor-probe", dest="monitor_probe", type=NATURAL, default=0,
+                   help="frames (every 40th of each episode, at most this many) whose privileged state "
+                   "a ridge probe reads from the latent at every epoch's end, logged as probe_<property> "
+                   "(0: none)")
     t.set_defaults(func=_cmd_train)
 
     e = command("eval", help="success rates on the paper's start-goal protocol")

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_pcjepa.paths import recorded_path
 from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.workers import process_pool
 from torchrl_pcjepa.progress import progress_bar
@@ -251,8 +252,8 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
             tasks.append((seed, ds.frames["state"][s].numpy(), ds.frames["state"][g].numpy(), 1000 * seed + e))
     identity = run_identity(ds, tasks, ckpt, cfg.goal_ckpt)
     journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
-        "scene": ds.scene, "data": str(Path(data).resolve()),
-        "checkpoint": None if ckpt is None else str(Path(ckpt).resolve()), "config": asdict(cfg),
+        "scene": ds.scene, "data": recorded_path(data),
+        "checkpoint": None if ckpt is None else recorded_path(ckpt), "config": asdict(cfg),
         "identity": identity})))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
@@ -283,7 +284,8 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
 
     scene = make_scene(ds.scene)
     solved = 100 * float(np.mean([scene.success(t[1], t[2]) for t in tasks]))
-    summary = {"scene": ds.scene, "checkpoint": ckpt, "data": str(Path(data).resolve()), "identity": identity,
+    summary = {"scene": ds.scene, "checkpoint": None if ckpt is None else recorded_path(ckpt),
+               "data": recorded_path(data), "identity": identity,
                "config": asdict(cfg), "seeds": list(cfg.seeds),
                "solved_at_start_percent": solved, "per_seed": rates,
                "mean": float(np.mean(rates)), "sd": float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,

@@ -31,7 +31,7 @@ import torch
 
 from torchrl_pcjepa.data.dataset import Dataset, ranges_to_cloud
 
-__all__ = ["PlanningMonitor"]
+__all__ = ["PlanningMonitor", "ProbeMonitor"]
 
 
 class PlanningMonitor:
@@ -112,3 +112,53 @@ class PlanningMonitor:
         wins = [play_episode(env, policy, cfg, self.start_state[i], self.goal_state[i], self.seed + i)[0]
                 for i in range(self.sim_episodes)]
         return float(np.mean(wins))
+
+
+class ProbeMonitor:
+    """What a model's latent holds of the scene's privileged state, read while it trains.
+
+    Fixes, once per run, every ``every``-th frame of each episode (at most ``frames`` of them,
+    spread over the episodes) and an episode-disjoint train/validation/test split of them, as
+    ``pcjepa probe`` splits (:func:`~torchrl_pcjepa.analysis.probe.episode_splits`). A call encodes
+    those frames with the model as planning encodes them and reports, per property of the scene,
+    the test R² of a ridge probe (λ chosen on validation) under ``probe_<property>``. Ridge alone:
+    it is closed form, so a probe every epoch costs the encoding and no training; ``pcjepa probe``
+    adds the MLP probe on the final checkpoint. A run that watches these numbers tells a latent
+    that never learnt a property from one that learnt and then discarded it.
+
+    Examples:
+        >>> mon = ProbeMonitor(open_dataset("data/pusht"), every=40)   # doctest: +SKIP
+        >>> mon(model)["probe_block angle (heading)"]                  # doctest: +SKIP
+        0.12
+    """
+
+    def __init__(self, dataset: Dataset, every: int = 40, frames: int = 4000, seed: int = 0,
+                 batch_size: int = 64) -> None:
+        from torchrl_pcjepa.analysis.probe import episode_splits, probe_rows, property_values
+
+        rows = probe_rows(dataset, every)
+        if len(rows) > frames:
+            rows = rows[np.linspace(0, len(rows) - 1, frames).round().astype(np.int64)]
+        picked = dataset.frames.select("state", "target", "episode")[torch.as_tensor(rows)]
+        self.values = property_values(dataset.scene, picked["state"].numpy(), picked["target"].numpy())
+        self.splits = episode_splits(picked["episode"].numpy(), seed)
+        self.rows, self.batch_size = rows, batch_size
+        self.clouds = dataset  # encoded lazily, a batch at a time: a few thousand scans do not fit twice
+
+    def __call__(self, model) -> dict:
+        from torchrl_pcjepa.analysis.probe import fit_ridge, r2_score
+
+        model = model.eval()
+        directions = self.clouds.directions()
+        ranges = self.clouds.frames["ranges"]
+        device = next(model.parameters()).device
+        with torch.no_grad():
+            z = torch.cat([model.encode(ranges_to_cloud(ranges[torch.as_tensor(b)], directions).to(device)).cpu()
+                           for b in np.array_split(self.rows, max(1, -(-len(self.rows) // self.batch_size)))])
+        x = z.double().numpy()
+        tr, va, te = (self.splits[k] for k in ("train", "val", "test"))
+        out = {}
+        for name, y in self.values.items():
+            ridge = fit_ridge(x[tr], y[tr], x[va], y[va])
+            out[f"probe_{name}"] = r2_score(y[te], ridge.predict(x[te]))
+        return out

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from torchrl_pcjepa.paths import recorded_path
 from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.data.dataset import ranges_to_cloud, open_dataset
 from torchrl_pcjepa.data.latents import encode_rows
@@ -48,7 +49,7 @@ from torchrl_pcjepa.models.config import WorldModelConfig
 from torchrl_pcjepa.models.jepa import PointJEPA
 from torchrl_pcjepa.models.token_wm import TokenWorldModelConfig, fit_canonical_frame
 from torchrl_pcjepa.models.objectives import sigreg
-from torchrl_pcjepa.monitor import PlanningMonitor
+from torchrl_pcjepa.monitor import PlanningMonitor, ProbeMonitor
 from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["train", "calibrated", "collapse_monitor", "warmup_cosine", "precision_context"]
@@ -132,9 +133,17 @@ def _state(path: Path):
                          f"{str(err).splitlines()[0]})") from None
 
 
+# Objective settings that shape only the training signal: a run may change them and start from a
+# model trained under others (the SIGReg batch statistic's weight and projections, say).
+TRAINING_ONLY = ("sigreg_weight", "sigreg_projections", "sigreg_knots")
+
+
 def _model_parts(cfg: dict) -> dict:
     """What defines the function a model computes, in JSON's types (a card's tuples are lists)."""
-    return {k: v for k, v in json.loads(json.dumps(cfg)).items() if k not in ("train", "preset")}
+    parts = {k: v for k, v in json.loads(json.dumps(cfg)).items() if k not in ("train", "preset")}
+    if "objective" in parts:
+        parts["objective"] = {k: v for k, v in parts["objective"].items() if k not in TRAINING_ONLY}
+    return parts
 
 
 def _load_init(model: torch.nn.Module, init, cfg, frozen: bool, name) -> None:
@@ -203,7 +212,7 @@ def _score(row: dict) -> tuple:
 def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool = False,
           device: str | None = None, max_steps: int | None = None, val_batches: int = 4,
           checkpoint_every: int = 200, progress: bool = True, init_from=None, monitor_pairs: int = 16,
-          monitor_episodes: int = 8, token_cache=None, encoder_from=None) -> dict:
+          monitor_episodes: int = 8, token_cache=None, encoder_from=None, monitor_probe: int = 0) -> dict:
     """Train ``cfg`` on the dataset folder ``data`` into the run folder ``out``; return the last log row.
 
     ``max_steps`` stops early (the schedule still spans the whole run), for tests and smoke runs.
@@ -213,7 +222,9 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     protocol episodes per epoch choose the ``best`` checkpoint. ``encoder_from`` (a point model's
     card) starts only the encoder and its projector from that model, whatever its objective, for a
     run that keeps a latent space another objective found (with ``frozen_encoder``, a predictor
-    stage on that encoder). ``token_cache``: where a token
+    stage on that encoder). ``monitor_probe`` frames (0: none) are probed at every epoch's end, and
+    each property's ridge R² is logged as ``probe_<property>`` (:class:`~torchrl_pcjepa.monitor.ProbeMonitor`).
+    ``token_cache``: where a token
     model's per-frame grids are cached (default ``out/tokens``; one cache serves every run on the
     same dataset and grid).
     """
@@ -318,6 +329,8 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         _, val_ids = split_episodes(len(ds.meta.episodes), t.val_fraction, t.seed)
         monitor = PlanningMonitor(ds, val_ids, pairs=monitor_pairs, sim_episodes=monitor_episodes,
                                   seed=t.seed)
+    # Probes of the latent at every epoch's end, on frames of all episodes (--monitor-probe).
+    probes = ProbeMonitor(ds, frames=monitor_probe, seed=t.seed) if monitor_probe and rank == 0 else None
     stats = (torch.tensor(ds.meta.action_mean, dtype=torch.float32),
              torch.tensor(ds.meta.action_std, dtype=torch.float32))
     log_path = out / "log.jsonl"
@@ -351,13 +364,15 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
                    "grad_norm": float(grad), "seconds": time.time() - t0,
                    **{f"train_{k}": v.item() for k, v in losses.items() if k != "latents"},
                    **_validate(calib, val, val_batches, device, autocast)}
+            if probes is not None:
+                row.update(probes(copy.deepcopy(calib)))
             if monitor is not None:
                 rng = torch.get_rng_state()  # simulated episodes seed the global generator
                 row.update(monitor(copy.deepcopy(calib).cpu(), *stats))
                 torch.set_rng_state(rng)
                 if best is None or _score(row) > best:
                     best = _score(row)
-                    save_world_model(out / "best", calib, *stats, step=step, dataset=str(ds.folder),
+                    save_world_model(out / "best", calib, *stats, step=step, dataset=recorded_path(ds.folder),
                                      planning=_planning(row), **lineage)
             if rank == 0:
                 with open(log_path, "a") as f:
@@ -443,7 +458,7 @@ def _drop_rows_after(log_path: Path, step: int) -> None:
 
 def _checkpoint(out, model, calib, opt, sched, rngs, ds, cfg, step, best, lineage) -> None:
     save_world_model(out / "model", calib, ds.meta.action_mean, ds.meta.action_std,
-                     step=step, dataset=str(ds.folder), **lineage)
+                     step=step, dataset=recorded_path(ds.folder), **lineage)
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "rngs": rngs, "step": step,
              "encoder_calls": int(model.encoder.calls) if isinstance(model, PointJEPA) else 0,

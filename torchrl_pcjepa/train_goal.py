@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrl_pcjepa.paths import recorded_path
 from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.data.latents import encode_rows
@@ -192,8 +193,8 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
                **validate(scored, targets[vj], latents[vj], latents[vi], val_noise)}
         if best is None or row["val_mse"] < best["val_mse"]:
             best = row
-            save_target_head(out / "head", scored, world_model=str(Path(ckpt).resolve()),
-                             dataset=str(Path(ds.folder).resolve()), episodes=len(chosen), **row)
+            save_target_head(out / "head", scored, world_model=recorded_path(ckpt),
+                             dataset=recorded_path(ds.folder), episodes=len(chosen), **row)
         out.mkdir(parents=True, exist_ok=True)
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")

@@ -134,6 +134,8 @@ def check_same_lists(a: dict, b: dict) -> None:
 
     sa, sb = settings(a), settings(b)
     unknown = ("dataset", "share of pairs solved at the start", "task list (SHA-256)")  # older outputs lack them
+    if None not in (sa["task list (SHA-256)"], sb["task list (SHA-256)"]):
+        del sa["dataset"], sb["dataset"]  # the lists' content decides; a path names one machine's folder
     diff = [f"{k}: {sa[k]} vs {sb[k]}" for k in sa
             if sa[k] != sb[k] and not (k in unknown and None in (sa[k], sb[k]))]
     if diff:
