@@ -139,11 +139,23 @@ TRAINING_ONLY = ("sigreg_weight", "sigreg_projections", "sigreg_knots")
 
 
 def _model_parts(cfg: dict) -> dict:
-    """What defines the function a model computes, in JSON's types (a card's tuples are lists)."""
-    parts = {k: v for k, v in json.loads(json.dumps(cfg)).items() if k not in ("train", "preset")}
+    """What defines the function a model computes, in JSON's types (a card's tuples are lists).
+
+    Floats are rounded to 12 significant digits: a ground plane derived from the scene by another
+    MuJoCo build differs in the last bit and describes the same model.
+    """
+    parts = {k: v for k, v in _rounded(json.loads(json.dumps(cfg))).items() if k not in ("train", "preset")}
     if "objective" in parts:
         parts["objective"] = {k: v for k, v in parts["objective"].items() if k not in TRAINING_ONLY}
     return parts
+
+
+def _rounded(v):
+    if isinstance(v, float):
+        return float(f"{v:.12g}")
+    if isinstance(v, dict):
+        return {k: _rounded(x) for k, x in v.items()}
+    return [_rounded(x) for x in v] if isinstance(v, list) else v
 
 
 def _load_init(model: torch.nn.Module, init, cfg, frozen: bool, name) -> None:
