@@ -1,0 +1,79 @@
+"""What the encoder-recipe experiments rely on: probes while training, SIGReg settings that change
+only the training signal, and --init-from across MuJoCo builds."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from conftest import tiny_config
+from torchrl_pcjepa.data.collect import collect
+from torchrl_pcjepa.models import PointJEPA
+from torchrl_pcjepa.monitor import ProbeMonitor
+from torchrl_pcjepa.train import train
+
+
+@pytest.fixture(scope="module")
+def reacher_ds(tmp_path_factory):
+    return collect("reacher", 6, tmp_path_factory.mktemp("d") / "reacher", workers=2, max_steps=60,
+                   progress=False)
+
+
+def _cfg():
+    cfg = tiny_config("reacher")
+    cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size = 2, 2, 4
+    return cfg
+
+
+def test_probe_monitor_reads_every_property_on_held_out_episodes(reacher_ds):
+    mon = ProbeMonitor(reacher_ds, every=2, frames=100)
+    assert len(mon.rows) == 100
+    # whole episodes in each split, every split present
+    eps = reacher_ds.frames["episode"][mon.rows].numpy()
+    test_eps, train_eps = set(eps[mon.splits["test"]]), set(eps[mon.splits["train"]])
+    assert test_eps and train_eps and not test_eps & train_eps
+    row = mon(PointJEPA(tiny_config("reacher")))
+    assert set(row) == {"probe_joint angles (headings)", "probe_joint velocities", "probe_elbow position",
+                        "probe_fingertip position"}
+    assert all(np.isfinite(v) and v <= 1 for v in row.values())
+    model = PointJEPA(tiny_config("reacher"))
+    assert mon(model) == ProbeMonitor(reacher_ds, every=2, frames=100)(model)  # fixed frames and splits
+
+
+def test_training_logs_probes_every_epoch(reacher_ds, tmp_path):
+    row = train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False, monitor_pairs=0,
+                monitor_probe=60)
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [2, 4]
+    assert all("probe_fingertip position" in r for r in log) and row == log[-1]
+
+
+def test_init_from_may_change_the_sigreg_settings_and_keeps_the_weights(reacher_ds, tmp_path):
+    train(_cfg(), reacher_ds.folder, tmp_path / "a", progress=False, monitor_pairs=0)
+    cfg = _cfg()
+    cfg.objective = dataclasses.replace(cfg.objective, sigreg_projections=128, sigreg_weight=0.5)
+    train(cfg, reacher_ds.folder, tmp_path / "b", progress=False, monitor_pairs=0, max_steps=1,
+          init_from=tmp_path / "a" / "model.json")
+    cfg.objective = dataclasses.replace(cfg.objective, action_weight=3.0)  # not a SIGReg setting
+    with pytest.raises(ValueError, match="configuration differs"):
+        train(cfg, reacher_ds.folder, tmp_path / "c", progress=False, monitor_pairs=0, max_steps=1,
+              init_from=tmp_path / "a" / "model.json")
+
+
+def test_init_from_accepts_a_ground_plane_that_differs_in_the_last_bit(reacher_ds, tmp_path):
+    # The ground plane is derived from the scene, and another MuJoCo build gave the Push-T plane's
+    # offset as 3.2109675333145313 where the card said 3.210967533314531: the same model.
+    plane = reacher_ds.ground_plane()
+    cfg = _cfg()
+    cfg.encoder = dataclasses.replace(cfg.encoder, ground=plane, min_height=0.0)
+    train(cfg, reacher_ds.folder, tmp_path / "a", progress=False, monitor_pairs=0)
+    nudged = tuple(np.nextafter(v, np.inf) if v else v for v in plane)
+    assert nudged != plane
+    cfg.encoder = dataclasses.replace(cfg.encoder, ground=nudged)
+    train(cfg, reacher_ds.folder, tmp_path / "b", progress=False, monitor_pairs=0, max_steps=1,
+          init_from=tmp_path / "a" / "model.json")
+    cfg.encoder = dataclasses.replace(cfg.encoder, ground=tuple(v + 1e-3 for v in plane))
+    with pytest.raises(ValueError, match="configuration differs"):
+        train(cfg, reacher_ds.folder, tmp_path / "c", progress=False, monitor_pairs=0, max_steps=1,
+              init_from=tmp_path / "a" / "model.json")
