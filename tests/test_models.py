@@ -8,6 +8,7 @@ from tensordict import TensorDict
 
 from torchrl_pcjepa import make_env
 from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model, preset, save_world_model
+from torchrl_pcjepa.models.cards import seal_card
 from torchrl_pcjepa.models.objectives import sigreg
 
 from conftest import condition, tiny_config as tiny
@@ -267,9 +268,9 @@ def test_cards_that_cannot_be_honoured_are_refused(tmp_path):
     body = json.loads(card.read_text())
     assert body["architecture"] == 2 and (body["frameskip"], body["context"]) == (5, 3)
 
-    def edited(**changes):
+    def edited(**changes):  # sealed anew, so that the checks behind the card's hash are what refuses
         path = tmp_path / "edited.json"
-        path.write_text(json.dumps({**body, **changes}))
+        path.write_text(json.dumps(seal_card({**body, **changes})))
         return path
 
     with pytest.raises(CheckpointError, match="architecture 1.*retrain"):
@@ -279,7 +280,9 @@ def test_cards_that_cannot_be_honoured_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match="do not match the model's blocks"):
         load_world_model(edited(action_mean=[0.0] * 5, action_std=[1.0] * 5))
     with pytest.raises(CheckpointError, match="actions of 2 values, the cube env takes 5"):
-        load_world_model(edited(scene="cube"), env=make_env("cube"))
+        load_world_model(edited(scene="cube", config={**body["config"], "scene": "cube"}), env=make_env("cube"))
+    with pytest.raises(CheckpointError, match="scene is 'cube', its configuration says 'tworoom'"):
+        load_world_model(edited(scene="cube"))
     weights = tmp_path / "m.safetensors"
     data = bytearray(weights.read_bytes())
     data[-7] ^= 0x01  # one flipped bit inside a weight

@@ -1,7 +1,5 @@
 import dataclasses
 import json
-import sys
-import types
 
 import pytest
 import torch
@@ -11,7 +9,7 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_pcjepa.data.collect import collect
 from torchrl_pcjepa.models import CheckpointError, load_world_model, save_world_model
 from torchrl_pcjepa.models.token_wm import (TokenWorldModel, block_causal_mask, fit_canonical_frame, load_backbone,
-                                            token_preset)
+                                            register_backbone, token_preset)
 from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
 from torchrl_pcjepa.train import train
 
@@ -97,8 +95,10 @@ def test_checkpoints_round_trip_and_name_their_kind(tmp_path):
     assert torch.equal(back.predict(z, a), wm.predict(z, a))
     body["architecture"] = 7
     card.write_text(json.dumps(body))
-    with pytest.raises(CheckpointError, match="vox-wm model of architecture 7"):
+    with pytest.raises(CheckpointError, match="does not match its card_sha256"):
         load_world_model(card)
+    with pytest.raises(CheckpointError, match="vox-wm model of architecture 7"):
+        load_world_model(card, trust=True)
 
 
 def test_an_unfitted_grid_and_a_missing_backbone_are_refused():
@@ -110,10 +110,8 @@ def test_an_unfitted_grid_and_a_missing_backbone_are_refused():
         load_backbone("no_such_backbone_pkg:build")
 
 
-def test_a_frozen_backbone_model_trains_only_its_predictor(monkeypatch):
-    module = types.ModuleType("tiny_backbone")
-    module.build = lambda: nn.Sequential(nn.Linear(3, 8), nn.ReLU())
-    monkeypatch.setitem(sys.modules, "tiny_backbone", module)
+def test_a_frozen_backbone_model_trains_only_its_predictor():
+    register_backbone("tiny_backbone:build", lambda: nn.Sequential(nn.Linear(3, 8), nn.ReLU()))
     cfg = token_preset("cpu", "tworoom", "frozen-wm", backbone="tiny_backbone:build", backbone_features=8)
     wm = TokenWorldModel(fit_canonical_frame(cfg, SCANS))
     z = wm.encode(SCANS)

@@ -32,19 +32,20 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from torchrl_pcjepa.atomic import atomic_write
+from torchrl_pcjepa.models.cards import (check_entries, check_state, check_types, file_sha256, load_weights,
+                                         read_card, seal_card, verify_card, weights_file)
 from torchrl_pcjepa.models.encoder import fourier_features
+from torchrl_pcjepa.versions import package_versions
 
 __all__ = ["TargetConfig", "TargetHead", "TargetMLP", "TargetShortcut", "TARGET_POSITIONS", "HEADS",
            "target_preset", "save_target_head", "load_target_head", "TargetHeadError", "ema_copy"]
@@ -96,8 +97,13 @@ class TargetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TargetConfig":
+        """The configuration a card holds; a field this version does not know is refused."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown TargetConfig fields {sorted(unknown)}")
         d = dict(d)
-        d["wavelengths"] = tuple(d["wavelengths"])
+        if isinstance(d.get("wavelengths"), list):
+            d["wavelengths"] = tuple(d["wavelengths"])
         return cls(**d)
 
 
@@ -349,60 +355,79 @@ class TargetHead(nn.Module):
         return (flow * (b - nb) + boot * nb) / b
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def save_target_head(path, head: TargetHead, **info) -> Path:
     """Write ``path.safetensors`` then its card ``path.json`` (format, config, scene, the world
-    model it belongs to, weights hash and ``info``)."""
+    model it belongs to, weights hash, ``info``, the package versions), sealed by its ``card_sha256``."""
     stem = Path(path).with_suffix("") if Path(path).suffix in (".json", ".safetensors") else Path(path)
     weights, card = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
     weights.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}
     atomic_write(weights, lambda p: save_file(state, str(p)))
-    body = {"format": HEAD_FORMAT, "scene": head.scene, "config": head.cfg.to_dict(),
-            "latent_dim": head.latent_dim, "target_dim": head.target_dim,
-            "workspace": {"centre": head.centre[:3].tolist(), "scale": float(head.scale)},
-            "world_model_sha256": head.world_model_sha256, "weights": weights.name,
-            "weights_sha256": _sha256(weights), **info}
-    atomic_write(card, lambda p: p.write_text(json.dumps(body, indent=1)))
+    body = seal_card({"format": HEAD_FORMAT, "scene": head.scene, "config": head.cfg.to_dict(),
+                      "latent_dim": head.latent_dim, "target_dim": head.target_dim,
+                      "workspace": {"centre": head.centre[:3].tolist(), "scale": float(head.scale)},
+                      "world_model_sha256": head.world_model_sha256, "weights": weights.name,
+                      "weights_sha256": file_sha256(weights), **info, "versions": package_versions()})
+    atomic_write(card, lambda p: p.write_text(json.dumps(body, indent=1, allow_nan=False)))
     return card
 
 
-def load_target_head(path, world_model=None) -> TargetHead:
-    """Rebuild a head from its card and weights; with ``world_model`` (a loaded
-    :class:`~torchrl_pcjepa.models.WorldModel`), refuse a head trained for another model.
+# A head card's entries and their JSON types.
+_ENTRIES = {"scene": str, "config": dict, "latent_dim": int, "target_dim": int, "workspace": dict,
+            "weights": str, "weights_sha256": str}
+
+
+def load_target_head(path, world_model=None, trust: bool = False) -> TargetHead:
+    """Rebuild a head from its card and weights, refusing edited, damaged or mismatched files; with
+    ``world_model`` (a loaded :class:`~torchrl_pcjepa.models.WorldModel`), refuse a head trained
+    for another model or of another latent size. ``trust`` loads a card whose ``card_sha256`` is
+    missing or does not match, or that names no world model.
 
     Examples:
         >>> head = load_target_head("runs/cube-goal/head.json", load_world_model("cube.json"))  # doctest: +SKIP
     """
     card_path = Path(path).with_suffix(".json")
-    if not card_path.exists():
-        raise TargetHeadError(f"{card_path} does not exist")
-    try:
-        card = json.loads(card_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise TargetHeadError(f"{card_path} is truncated or not a target-head card: {err}") from None
-    if not isinstance(card, dict) or card.get("format") != HEAD_FORMAT:
+    card = read_card(card_path, TargetHeadError, HEAD_FORMAT)
+    if card.get("format") != HEAD_FORMAT:
         raise TargetHeadError(f"{card_path} is not a {HEAD_FORMAT} card")
-    weights = card_path.with_name(card["weights"])
-    if not weights.exists() or _sha256(weights) != card["weights_sha256"]:
-        raise TargetHeadError(f"{weights} is missing or does not match the SHA-256 in {card_path.name}")
-    try:
-        state = load_file(str(weights))
-    except (SafetensorError, OSError) as err:
-        raise TargetHeadError(f"{weights} is not a readable safetensors file: {err}") from None
+    verify_card(card_path, card, TargetHeadError, trust, "--trust-card")
+    check_entries(card_path, card, _ENTRIES, TargetHeadError)
+    if card["scene"] not in TARGET_POSITIONS:
+        raise TargetHeadError(f"{card_path}: unknown scene {card['scene']!r}; valid: {', '.join(sorted(TARGET_POSITIONS))}")
     ws = card["workspace"]
-    head = TargetHead(TargetConfig.from_dict(card["config"]), card["scene"], card["latent_dim"],
-                      ws["centre"], ws["scale"], card["target_dim"])
+    check_entries(card_path, ws, {"centre": list, "scale": float}, TargetHeadError)
+    try:
+        cfg = TargetConfig.from_dict(card["config"])
+    except (TypeError, ValueError) as err:
+        raise TargetHeadError(f"{card_path}: its configuration is malformed: {err}") from None
+    why = check_types(cfg)
+    if why:
+        raise TargetHeadError(f"{card_path}: {why}")
+    weights = weights_file(card_path, card, TargetHeadError)
+    if file_sha256(weights) != card["weights_sha256"]:
+        raise TargetHeadError(f"{weights} does not match the SHA-256 in {card_path.name}")
+    state = load_weights(weights, TargetHeadError)
+    wm_sha = card.get("world_model_sha256")
+    if not isinstance(wm_sha, str) and not (wm_sha is None and trust):
+        raise TargetHeadError(f"{card_path} names no world model (world_model_sha256 {wm_sha!r}), so it "
+                              "cannot be checked against one; load it with trust=True (--trust-card) to use it anyway")
+    try:
+        head = TargetHead(cfg, card["scene"], card["latent_dim"], ws["centre"], ws["scale"], card["target_dim"])
+    except (ValueError, TypeError, RuntimeError) as err:
+        raise TargetHeadError(f"{card_path}: its configuration does not build a head ({err})") from None
+    # A head saved before its statistics were set accepts any target: its range is infinite.
+    check_state(weights, state, head, TargetHeadError, unbounded=("target_low", "target_high"))
     head.load_state_dict(state)
-    head.world_model_sha256 = card["world_model_sha256"]
+    head.world_model_sha256 = wm_sha
     head.card = card
     if world_model is not None:
         if world_model.scene != head.scene:
             raise TargetHeadError(f"{card_path} is a {head.scene} head, the world model is for {world_model.scene}")
         head.check_world_model(world_model.card["weights_sha256"])
+        latent = world_model.model.latent_dim
+        if head.latent_dim != latent:
+            raise TargetHeadError(f"{card_path} makes latents of {head.latent_dim} values, the world model's "
+                                  f"have {latent}")
     return head.eval()
 
 

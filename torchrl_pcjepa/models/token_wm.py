@@ -7,7 +7,9 @@
     loss  = MSE(ŝ, s)                             nothing downstream of the tokens can collapse
 
 The state comes from :mod:`~torchrl_pcjepa.models.voxel`: the 25 statistics per cell of Vox-WM, or a
-frozen per-point backbone pooled per cell (``frozen-wm``, Utonia-WM when the backbone is Utonia). Only
+frozen per-point backbone pooled per cell (``frozen-wm``, Utonia-WM when the backbone is Utonia). The
+backbone is the user's code: a card only names it, and the network comes from the caller or from
+:func:`register_backbone`, never from importing what a file says. Only
 the action embedding and DINO-WM's token transformer train: each frame's action block is embedded,
 tiled over the frame's cells and concatenated onto each token; a token attends to every token of its
 own and earlier frames (the frame-block-causal mask). The readout adds a zero-initialised change to
@@ -24,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -38,7 +41,8 @@ from torchrl_pcjepa.models.voxel import (GRID_DIMS, VOX_FEATURES, FrozenBackbone
                                          fit_grid, fit_ground_plane, vox_tokens)
 
 __all__ = ["TOKEN_KINDS", "CPU_GRID_DIMS", "TokenConfig", "TokenPredictorConfig", "TokenWorldModelConfig",
-           "TokenWorldModel", "token_preset", "fit_canonical_frame", "block_causal_mask", "load_backbone"]
+           "TokenWorldModel", "token_preset", "fit_canonical_frame", "block_causal_mask", "load_backbone",
+           "register_backbone", "registered_backbone"]
 
 TOKEN_KINDS = ("vox-wm", "frozen-wm")
 # The CPU preset's grids, chosen on data (scripts/grid_check.py): on 60 pairs of a dataset's frames 1–25 steps apart, the
@@ -63,9 +67,10 @@ class TokenConfig:
     rotation: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     fitted: bool = False  # whether plane and box come from the dataset (fit_canonical_frame)
-    # frozen-wm: the import path "module:factory" of a callable returning the frozen per-point
-    # network (an nn.Module, coordinates (M, 3) → features (M, backbone_features)); tokens are
-    # projected to ``width``. Vox-WM: no backbone, tokens are the 25 statistics.
+    # frozen-wm: the name of the frozen per-point network (an nn.Module, coordinates (M, 3) →
+    # features (M, backbone_features)), by convention the "module:factory" the user built it with;
+    # only a name, looked up in register_backbone's registry, never imported from a card. Tokens
+    # are projected to ``width``. Vox-WM: no backbone, tokens are the 25 statistics.
     backbone: str | None = None
     backbone_features: int = 0
     width: int = 192
@@ -178,7 +183,8 @@ def fit_canonical_frame(cfg: TokenWorldModelConfig, clouds: torch.Tensor) -> Tok
 
 def load_backbone(spec: str) -> nn.Module:
     """The frozen network named by ``spec``, "module:factory" (the factory is called with no
-    arguments). A backbone that is not installed is a clear error."""
+    arguments): imports ``module``, so ``spec`` must come from the user (a command-line flag they
+    typed), never from a file. A backbone that is not installed is a clear error."""
     module, _, factory = spec.partition(":")
     if not module or not factory:
         raise ValueError(f"a backbone is named 'module:factory', got {spec!r}")
@@ -189,6 +195,33 @@ def load_backbone(spec: str) -> nn.Module:
                          "weights (docs/models.md says how for Utonia)") from None
     if not isinstance(net, nn.Module):
         raise ValueError(f"backbone {spec!r} returned {type(net).__name__}, not an nn.Module")
+    return net
+
+
+_BACKBONES: dict[str, Callable[[], nn.Module]] = {}
+
+
+def register_backbone(name: str, factory: Callable[[], nn.Module]) -> None:
+    """Make ``factory`` (called with no arguments, returning the frozen per-point ``nn.Module``) the
+    backbone of the frozen-wm configurations and cards that name ``name``.
+
+    Examples:
+        >>> register_backbone("tiny:mlp", lambda: nn.Linear(3, 8))
+        >>> registered_backbone("tiny:mlp")
+        Linear(in_features=3, out_features=8, bias=True)
+    """
+    _BACKBONES[name] = factory
+
+
+def registered_backbone(name: str) -> nn.Module:
+    """A new instance of the backbone registered under ``name`` (:func:`register_backbone`)."""
+    if name not in _BACKBONES:
+        raise ValueError(f"the frozen-wm backbone {name!r} is not registered: pass the network "
+                         f"(load_world_model(..., backbone=net)), register it in your code "
+                         f"(register_backbone({name!r}, factory)), or give the command --backbone {name}")
+    net = _BACKBONES[name]()
+    if not isinstance(net, nn.Module):
+        raise ValueError(f"backbone {name!r} returned {type(net).__name__}, not an nn.Module")
     return net
 
 
@@ -230,8 +263,8 @@ class TokenWorldModel(nn.Module):
 
     Args:
         cfg: the configuration; its plane and box must be fitted (:func:`fit_canonical_frame`).
-        backbone: the frozen per-point network of a ``frozen-wm`` model; by default built from
-            ``cfg.tokens.backbone`` (:func:`load_backbone`).
+        backbone: the frozen per-point network of a ``frozen-wm`` model; by default the one
+            registered under ``cfg.tokens.backbone`` (:func:`register_backbone`).
 
     Latents are the flattened grids, ``(..., C·F)``.
 
@@ -253,7 +286,7 @@ class TokenWorldModel(nn.Module):
         self.cfg = cfg
         t, p = cfg.tokens, cfg.predictor
         if cfg.model == "frozen-wm":
-            net = backbone if backbone is not None else load_backbone(t.backbone)
+            net = backbone if backbone is not None else registered_backbone(t.backbone)
             # A submodule outside the state dict: the backbone's weights are the user's, not ours.
             self._frozen = [FrozenBackboneTokens(net, t.backbone_features, t.grid, t.plane, t.width,
                                                  t.input_scale, t.projection_seed)]
