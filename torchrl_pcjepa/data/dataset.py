@@ -4,7 +4,14 @@ A folder holds ``meta.json`` (scene, sensor, episodes, action statistics, format
 ``frames/`` (a memory-mapped TensorDict preallocated for the planned rows). A frame stores the ray
 ranges rather than the cloud: the sensor is fixed, so ``direction × range`` rebuilds the float32 cloud
 bit for bit at a third of the bytes. Rows are written before ``meta.json`` is atomically replaced, so
-a killed writer leaves at most rows past ``meta["rows"]``, which the next writer overwrites.
+a killed writer leaves at most rows past ``meta["rows"]``, which the next writer overwrites. Disk
+space for an episode's rows is reserved before they are written, so a full disk is an error that
+names the file rather than a crash of the mapping.
+
+A reader takes a folder as untrusted input and never writes to it: the frame files are mapped
+read-only, and ``meta.json`` is checked on opening against what is on disk (every frame file listed,
+inside the folder and no symbolic link, with the size its shape needs; episodes that tile the
+recorded rows and whose first and last flags agree with the frames).
 
 Row keys: ``episode``, ``step``, ``state``, ``action`` (the action taken at this frame, zeros on the
 last one), ``ranges``, ``target``, ``goal_state``, ``is_first``, ``is_last``, ``terminated``
@@ -15,7 +22,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,7 +34,7 @@ from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
 from envs import Mount
-from torchrl_pcjepa.atomic import atomic_write
+from torchrl_pcjepa.atomic import WriteError, atomic_write
 from torchrl_pcjepa.sensor import SENTINEL, RangeSensor
 
 __all__ = ["FORMAT", "VERSION", "DatasetError", "SensorConfig", "DatasetWriter", "Dataset",
@@ -141,9 +150,46 @@ class Meta:
             raise DatasetError(f"{folder} has format version {raw.get('version')}, this library "
                                f"reads version {VERSION}")
         try:
-            return cls(**raw)
+            meta = cls(**raw)
         except TypeError as err:  # fields missing or unknown
             raise DatasetError(f"{path} is malformed: {err}") from None
+        meta.check(path)
+        return meta
+
+    def check(self, path: Path) -> None:
+        """Refuse entries of the wrong type and episodes that do not tile the recorded rows in order."""
+        for name in ("state_dim", "action_dim", "target_dim", "num_rays", "capacity", "planned_episodes", "rows"):
+            value = getattr(self, name)
+            if not _whole(value) or value < 0:
+                raise DatasetError(f"{path}: {name!r} must be a whole number >= 0, got {value!r}")
+        if self.rows > self.capacity:
+            raise DatasetError(f"{path} records {self.rows} rows, more than the {self.capacity} its frame "
+                               "files hold")
+        if not isinstance(self.files, dict) or not all(isinstance(k, str) and _whole(v) for k, v in self.files.items()):
+            raise DatasetError(f"{path}: 'files' must map frame file names to their sizes in bytes")
+        if not isinstance(self.episodes, list):
+            raise DatasetError(f"{path}: 'episodes' must be a list of [start row, frames, success]")
+        end = 0
+        for e, ep in enumerate(self.episodes):
+            if not (isinstance(ep, list) and len(ep) == 3 and _whole(ep[0]) and _whole(ep[1])
+                    and (ep[2] is None or isinstance(ep[2], bool))):
+                raise DatasetError(f"{path}: episode {e} is {ep!r}, not [start row, frames, success]")
+            if ep[0] != end or ep[1] < 1:
+                raise DatasetError(f"{path}: episode {e} spans rows {ep[0]}..{ep[0] + ep[1] - 1}; episodes "
+                                   f"must follow each other from row 0 with at least one frame each "
+                                   f"(this one should start at row {end})")
+            end = ep[0] + ep[1]
+        if end != self.rows:
+            raise DatasetError(f"{path}: its episodes cover {end} rows, it records {self.rows}")
+        for name in ("action_mean", "action_std"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, list) or len(value) != self.action_dim or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in value)):
+                raise DatasetError(f"{path}: {name!r} must be {self.action_dim} finite numbers, got {value!r}")
+
+
+def _whole(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
 
 
 class DatasetWriter:
@@ -187,9 +233,11 @@ class DatasetWriter:
             if mismatch:
                 raise DatasetError(f"{folder} holds a different dataset; differing settings "
                                    f"(stored, requested): {mismatch}")
-            return cls(folder, meta, _open_frames(folder, meta))
+            return cls(folder, meta, _open_frames(folder, meta, writable=True))
         if folder.exists() and any(folder.iterdir()):
             raise DatasetError(f"{folder} is not empty and is not a dataset folder; choose another --out")
+        if folder.exists() and not os.access(folder, os.W_OK):
+            raise DatasetError(f"{folder} is not writable; choose another --out")
         # Built beside the folder and renamed into place once meta.json is written, so a kill
         # while the frame files are laid out leaves no half-made folder that a rerun would refuse.
         staging = folder.with_name(f".{folder.name}.creating")
@@ -209,7 +257,7 @@ class DatasetWriter:
         if folder.exists():
             folder.rmdir()  # empty, checked above
         staging.rename(folder)
-        return cls(folder, meta, _open_frames(folder, meta))
+        return cls(folder, meta, _open_frames(folder, meta, writable=True))
 
     def append(self, episode: TensorDict, success: bool | None) -> None:
         """Write one whole episode (a TensorDict of its frames) and record it."""
@@ -217,10 +265,25 @@ class DatasetWriter:
         start = self.meta.rows
         if start + n > self.meta.capacity:
             raise DatasetError(f"episode of {n} frames does not fit: {self.meta.capacity - start} rows left")
+        self._reserve(start, n)
         self.frames[start:start + n] = episode
         self.meta.rows = start + n
         self.meta.episodes.append([start, n, None if success is None else bool(success)])
         self.meta.write(self.folder)
+
+    def _reserve(self, start: int, n: int) -> None:
+        """Allocate disk blocks for rows ``start … start + n − 1`` of every frame file: the files are
+        sparse, and writing a mapped page the disk has no room for kills the process (SIGBUS)."""
+        for name in self.meta.files:
+            path = self.folder / name
+            row = path.stat().st_size // self.meta.capacity
+            fd = os.open(path, os.O_RDWR)
+            try:
+                os.posix_fallocate(fd, start * row, n * row)
+            except OSError as err:
+                raise WriteError(err.errno, f"cannot write {path}: {os.strerror(err.errno)}") from None
+            finally:
+                os.close(fd)
 
     def finalize(self) -> "Dataset":
         """Compute the action statistics, mark the dataset complete and return it opened."""
@@ -234,24 +297,96 @@ class DatasetWriter:
         return open_dataset(self.folder)
 
 
-def _open_frames(folder: Path, meta: Meta) -> TensorDict:
-    path = folder / FRAMES
-    if not (path / "meta.json").exists():
-        raise DatasetError(f"{folder} is truncated: {FRAMES}/ is missing")
-    # Mapping silently re-extends a cut file with zeros, so sizes are checked before mapping.
+def _check_files(folder: Path, meta: Meta) -> None:
+    """Every frame file on disk is listed in ``meta.files`` with its size, and every listed one is a
+    regular file inside ``frames/``: mapping would silently re-extend a cut file with zeros, and a
+    link would read (or, for a writer, write) a file outside the dataset."""
+    frames = folder / FRAMES
+    if frames.is_symlink() or not (frames / "meta.json").is_file():
+        raise DatasetError(f"{folder} is truncated: {FRAMES}/ is missing" if not frames.is_symlink() else
+                           f"{folder}: {FRAMES}/ is a symbolic link; a dataset holds its own frames")
+    for root, dirs, files in os.walk(frames):
+        for name in dirs + files:
+            p = Path(root, name)
+            if p.is_symlink():
+                raise DatasetError(f"{folder}: {p.relative_to(folder)} is a symbolic link; a dataset holds "
+                                   "its own frames")
+    on_disk = {str(p.relative_to(folder)) for p in frames.glob("**/*.memmap")}
+    listed = set(meta.files)
+    if on_disk != listed:
+        odd = sorted(listed - on_disk) or sorted(on_disk - listed)
+        raise DatasetError(f"{folder}: meta.json lists frame files {sorted(listed)[:3]}…, {FRAMES}/ holds "
+                           f"{sorted(on_disk)[:3]}… (first difference: {odd[0]}); the dataset is damaged")
     for name, size in meta.files.items():
         f = folder / name
-        if not f.exists() or f.stat().st_size != size:
-            have = f.stat().st_size if f.exists() else "no"
-            raise DatasetError(f"{folder} is truncated: {name} has {have} bytes, {size} expected")
+        if f.stat().st_size != size:
+            raise DatasetError(f"{folder} is truncated: {name} has {f.stat().st_size} bytes, {size} expected")
+
+
+def _leaf_file(folder: Path, key) -> Path:
+    return folder / FRAMES / Path(*((key,) if isinstance(key, str) else key)).with_suffix(".memmap")
+
+
+def _map_read_only(folder: Path, layout: TensorDict) -> TensorDict:
+    """The frames as tensors over read-only shared mappings of their files (``layout``: the frames'
+    structure on the meta device): a reader cannot change the files, and, unlike a copy-on-write
+    mapping, a file larger than the memory maps."""
+    leaves = {}
+    for key, meta_tensor in layout.items(include_nested=True, leaves_only=True):
+        dtype = torch.empty(0, dtype=meta_tensor.dtype).numpy().dtype
+        array = np.memmap(_leaf_file(folder, key), dtype=dtype, mode="r", shape=tuple(meta_tensor.shape))
+        with warnings.catch_warnings():  # read-only on purpose: a write is a crash, not a change
+            warnings.simplefilter("ignore", UserWarning)
+            leaves[key] = torch.from_numpy(array)
+    td = TensorDict({}, layout.batch_size)
+    for key, value in leaves.items():
+        td[key] = value
+    return td
+
+
+def _check_layout(folder: Path, meta: Meta, layout: TensorDict) -> None:
+    """The frames hold the row keys, with the sizes ``meta.json`` records and the files' bytes."""
+    want = row_template(meta.state_dim, meta.action_dim, meta.target_dim, meta.num_rays, 1)
+    if layout.batch_size[:1] != torch.Size([meta.capacity]):
+        raise DatasetError(f"{folder}: {FRAMES}/ holds {layout.batch_size[0] if layout.batch_dims else 0} rows, "
+                           f"meta.json records a capacity of {meta.capacity}")
+    for key, t in want.items():
+        have = layout.get(key, None)
+        if have is None or have.shape[1:] != t.shape[1:] or have.dtype != t.dtype:
+            got = "nothing" if have is None else f"{have.dtype} {tuple(have.shape[1:])}"
+            raise DatasetError(f"{folder}: frame column {key!r} should be {t.dtype} {tuple(t.shape[1:])} per "
+                               f"row, {FRAMES}/ holds {got}")
+    for key, t in layout.items(include_nested=True, leaves_only=True):
+        name = str(_leaf_file(folder, key).relative_to(folder))
+        need = t.numel() * t.element_size()
+        if meta.files.get(name) != need:
+            raise DatasetError(f"{folder}: {name} should hold {need} bytes for its {tuple(t.shape)} values, "
+                               f"meta.json records {meta.files.get(name)}")
+
+
+def _open_frames(folder: Path, meta: Meta, writable: bool = False) -> TensorDict:
+    _check_files(folder, meta)
     try:
-        frames = TensorDict.load_memmap(str(path))
+        layout = TensorDict.load_memmap(str(folder / FRAMES), device="meta", allow_pickle=False)
     except Exception as err:  # unreadable frame metadata
         raise DatasetError(f"{folder} is truncated: cannot map {FRAMES}/ ({err})") from None
-    if frames.shape[0] != meta.capacity or meta.rows > meta.capacity:
-        raise DatasetError(f"{folder} is truncated: {frames.shape[0]} rows mapped, "
-                           f"{meta.capacity} expected")
-    return frames
+    _check_layout(folder, meta, layout)
+    if writable:
+        return TensorDict.load_memmap(str(folder / FRAMES), mode="r+", allow_pickle=False)
+    return _map_read_only(folder, layout)
+
+
+def _check_episode_flags(folder: Path, meta: Meta, frames: TensorDict) -> None:
+    """Each recorded episode starts on a first frame, ends on a last one and holds no other first
+    frame: ``meta.json`` cannot merge, split or shift the episodes the frames record."""
+    first, last = frames["is_first"][:meta.rows], frames["is_last"][:meta.rows]
+    starts = torch.tensor([s for s, _, _ in meta.episodes], dtype=torch.int64)
+    ends = torch.tensor([s + n - 1 for s, n, _ in meta.episodes], dtype=torch.int64)
+    firsts, lasts = first.nonzero().flatten(), last.nonzero().flatten()
+    if not (torch.equal(firsts, starts) and torch.equal(lasts, ends)):
+        raise DatasetError(f"{folder}: meta.json records {len(starts)} episodes, the frames' first and last "
+                           f"flags mark {len(firsts)} (starting at rows {firsts[:5].tolist()}…); the "
+                           "episode table does not describe these frames")
 
 
 class Dataset:
@@ -316,9 +451,12 @@ def open_dataset(folder) -> Dataset:
     folder = Path(folder)
     meta = Meta.read(folder)
     frames = _open_frames(folder, meta)
+    _check_episode_flags(folder, meta, frames)
     if not meta.complete:
         raise DatasetError(f"{folder} is unfinished ({len(meta.episodes)} of {meta.planned_episodes} "
                            "episodes); run the same command again to resume it")
     if meta.rows == 0:
         raise DatasetError(f"{folder} is empty: it holds no frames")
+    if meta.action_mean is None or meta.action_std is None:
+        raise DatasetError(f"{folder} is marked complete but records no action statistics")
     return Dataset(folder, meta, frames)
