@@ -96,7 +96,7 @@ def test_a_killed_evaluation_resumes_from_its_journal(ds, tmp_path, monkeypatch)
         header + "".join(json.dumps(e) + "\n" for e in kept) + episodes[2][:9])  # killed mid-line
     ran = []
     real = ev.run_episode
-    monkeypatch.setattr(ev, "run_episode", lambda *a: ran.append(a[-1]) or real(*a))
+    monkeypatch.setattr(ev, "run_episode", lambda *a: ran.append(a[5]) or real(*a))  # a[5]: the seed
     resumed = evaluate(ds.folder, cfg, out=tmp_path / "b", progress=False)
     assert ran == [2, 1000, 1001, 1002]  # only the episodes the journal lacks
     outcomes = {e["episode"]: e["success"] for e in map(json.loads, episodes)}

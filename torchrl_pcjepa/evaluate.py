@@ -9,7 +9,9 @@ episode is seeded by its own number, so its outcome depends neither on the worke
 on the episodes before it; with an output folder every finished episode is journaled there, and a
 run that was killed resumes where it stopped. A journal is identified by content (the SHA-256 of the
 model's weights and card, of the dataset's ``meta.json`` and of the task list), so a checkpoint or
-dataset replaced under the same path is refused instead of mixed in.
+dataset replaced under the same path is refused instead of mixed in. The journal's first line and
+``results.json`` record the package versions they ran under (information: a resume under other
+versions is not refused, and the summary records those of the run that finished it).
 
 Sensor degradations (paper Table 3) apply :class:`~torchrl_pcjepa.transforms.RangeNoise` and
 :class:`~torchrl_pcjepa.transforms.ReturnDropout` to the observed clouds, or to the observed and the
@@ -29,28 +31,44 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_pcjepa.atomic import WriteError, atomic_write
 from torchrl_pcjepa.paths import recorded_path
 from torchrl_pcjepa.data.dataset import open_dataset
+from torchrl_pcjepa.versions import package_versions
 from torchrl_pcjepa.workers import process_pool
 from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
-           "mpc_policy", "play_episode", "perturbed", "run_identity"]
+           "mpc_policy", "play_episode", "perturbed", "run_identity", "seed_task_hashes"]
 
 PAPER_SEEDS = (1, 25, 35, 36, 40, 42, 65, 80, 83, 99)
 
 
+# Episode seeds are 1000·seed + index, and torch and numpy take seeds below 2**63 and 2**32 · 1000.
+MAX_SEED = 2**32 - 1
+
+
 def parse_seeds(text: str) -> tuple[int, ...]:
-    """``"10"`` → the first 10 of the paper's seeds; ``"0,1,2"`` → exactly those seeds."""
+    """``"10"`` → the first 10 of the paper's seeds; ``"0,1,2"`` → exactly those seeds.
+
+    Examples:
+        >>> parse_seeds("3"), parse_seeds("7, 3")
+        ((1, 25, 35), (7, 3))
+    """
+    parts = [x.strip() for x in text.split(",") if x.strip()]
+    if not parts or not all(x.isdigit() for x in parts):
+        raise ValueError(f"--seeds {text}: give a count N or a comma-separated list of non-negative whole numbers")
     if "," not in text:
-        n = int(text)
+        n = int(parts[0])
         if not 1 <= n <= len(PAPER_SEEDS):
             raise ValueError(f"--seeds {n}: a count takes the first N of the paper's {len(PAPER_SEEDS)} "
                              f"seeds {list(PAPER_SEEDS)}; give an explicit list (e.g. 0,1,2) for others")
         return PAPER_SEEDS[:n]
-    seeds = tuple(int(x) for x in text.split(",") if x.strip())
-    if len(set(seeds)) != len(seeds) or any(x < 0 for x in seeds):
-        raise ValueError(f"--seeds {text}: seeds must be distinct non-negative integers")
+    seeds = tuple(int(x) for x in parts)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text}: seeds must be distinct")
+    if max(seeds) > MAX_SEED:
+        raise ValueError(f"--seeds {text}: a seed is at most {MAX_SEED}")
     return seeds
 
 
@@ -125,6 +143,18 @@ def _sha256_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def seed_task_hashes(tasks) -> dict[str, str]:
+    """SHA-256 of each seed's task list (episode numbers, start and goal states), by seed: two runs
+    hold the same lists for a seed whatever order their seeds came in."""
+    per_seed: dict = {}
+    for seed, start, goal, number in tasks:
+        h = per_seed.setdefault(str(seed), hashlib.sha256())
+        h.update(np.asarray([seed, number], np.int64).tobytes())
+        h.update(np.ascontiguousarray(start, np.float64).tobytes())
+        h.update(np.ascontiguousarray(goal, np.float64).tobytes())
+    return {seed: h.hexdigest() for seed, h in per_seed.items()}
+
+
 def run_identity(ds, tasks, ckpt=None, goal_ckpt=None) -> dict:
     """What a run is, by content: SHA-256 of the dataset's ``meta.json``, of the task list
     (seed, episode number, start and goal states) and, for a model (and a target head), of its
@@ -168,8 +198,8 @@ def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig, goal_head=N
     return mpc_env(env, policy, None if goal_head is None else TargetToLatent(goal_head)), policy
 
 
-def _setup(ckpt, scene: str, cfg: EvalConfig):
-    key = (ckpt, scene, cfg.planner, cfg.policy, cfg.noise, cfg.dropout, cfg.scope, cfg.goal_ckpt)
+def _setup(ckpt, scene: str, cfg: EvalConfig, trust: bool = False, backbone=None):
+    key = (ckpt, scene, cfg.planner, cfg.policy, cfg.noise, cfg.dropout, cfg.scope, cfg.goal_ckpt, trust)
     if key not in _WORKER:
         from torchrl_pcjepa.env import make_env
 
@@ -179,12 +209,12 @@ def _setup(ckpt, scene: str, cfg: EvalConfig):
         else:
             from torchrl_pcjepa.models import load_world_model
 
-            wm = load_world_model(ckpt, env=env)
+            wm = load_world_model(ckpt, env=env, backbone=backbone, trust=trust)
             head = None
             if cfg.goal_ckpt is not None:
                 from torchrl_pcjepa.models.target import load_target_head
 
-                head = load_target_head(cfg.goal_ckpt, wm)
+                head = load_target_head(cfg.goal_ckpt, wm, trust=trust)
             _WORKER[key] = mpc_policy(env, wm.model, wm.action_mean, wm.action_std, cfg, head)
     return _WORKER[key]
 
@@ -216,14 +246,18 @@ def play_episode(env, policy, cfg: EvalConfig, start: np.ndarray, goal: np.ndarr
 
 
 def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,
-                seed: int) -> tuple[bool, list[float]]:
+                seed: int, trust: bool = False, backbone=None) -> tuple[bool, list[float]]:
     """One evaluation episode of a checkpoint (or Random): ``(success, CEM solve times in seconds)``."""
-    env, policy = _setup(ckpt, scene, cfg)
+    env, policy = _setup(ckpt, scene, cfg, trust, backbone)
     return play_episode(env, policy, cfg, start, goal, seed)
 
 
-def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progress: bool = True) -> dict:
-    """Run the protocol; write ``results.json``, ``results.csv`` and ``success.png`` into ``out``."""
+def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progress: bool = True,
+             trust: bool = False, backbone=None) -> dict:
+    """Run the protocol; write ``results.json``, ``results.csv`` and ``success.png`` into ``out``.
+
+    ``trust`` and ``backbone`` go to :func:`~torchrl_pcjepa.models.load_world_model` (and ``trust``
+    to the target head's loading)."""
     ds = open_dataset(data)
     if cfg.policy == "mpc" and ckpt is None:
         raise ValueError("--policy mpc needs --ckpt")
@@ -237,13 +271,13 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     if cfg.policy == "mpc":
         from torchrl_pcjepa.models import load_world_model
 
-        wm = load_world_model(ckpt)
+        wm = load_world_model(ckpt, backbone=backbone, trust=trust)
         if wm.card["scene"] != ds.scene:
             raise ValueError(f"checkpoint was trained on scene {wm.card['scene']!r}, the dataset is {ds.scene!r}")
         if cfg.goal_ckpt is not None:
             from torchrl_pcjepa.models.target import load_target_head
 
-            load_target_head(cfg.goal_ckpt, wm)  # refuses another model's head before any episode
+            load_target_head(cfg.goal_ckpt, wm, trust=trust)  # refuses another model's head before any episode
     if cfg.episodes > 1000:
         raise ValueError(f"{cfg.episodes} episodes per seed: at most 1000 (episode seeds are 1000·seed + index)")
     tasks = []
@@ -254,7 +288,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
         "scene": ds.scene, "data": recorded_path(data),
         "checkpoint": None if ckpt is None else recorded_path(ckpt), "config": asdict(cfg),
-        "identity": identity})))
+        "identity": identity, "versions": package_versions()})))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
     bar = progress_bar(total=len(tasks), initial=len(tasks) - len(todo),
@@ -262,7 +296,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
                disable=not progress)
     ckpt = None if ckpt is None else str(ckpt)
     args = [[ckpt] * len(todo), [ds.scene] * len(todo), [cfg] * len(todo), [t[1] for t in todo],
-            [t[2] for t in todo], [t[3] for t in todo]]
+            [t[2] for t in todo], [t[3] for t in todo], [trust] * len(todo), [backbone] * len(todo)]
     if workers > 1 and todo:
         pool = process_pool(workers)
         outcomes = pool.map(run_episode, *args)
@@ -286,6 +320,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     solved = 100 * float(np.mean([scene.success(t[1], t[2]) for t in tasks]))
     summary = {"scene": ds.scene, "checkpoint": None if ckpt is None else recorded_path(ckpt),
                "data": recorded_path(data), "identity": identity,
+               "tasks_sha256_per_seed": seed_task_hashes(tasks), "versions": package_versions(),
                "config": asdict(cfg), "seeds": list(cfg.seeds),
                "solved_at_start_percent": solved, "per_seed": rates,
                "mean": float(np.mean(rates)), "sd": float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
@@ -310,13 +345,17 @@ class _Journal:
             whole = raw.rfind(b"\n") + 1  # a kill mid-write leaves a partial last line
             lines = raw[:whole].decode().splitlines()
             if lines:
-                theirs = json.loads(lines[0])
+                theirs = _journal_line(self.path, lines[0], 1)
                 diff = _differences(theirs, header)
                 if diff:
                     raise ValueError(f"{out} holds an evaluation of another run (different "
                                      f"{', '.join(diff)}); use another --out or delete {self.path}")
-                for line in lines[1:]:
-                    e = json.loads(line)
+                for n, line in enumerate(lines[1:], 2):
+                    e = _journal_line(self.path, line, n)
+                    if not (isinstance(e.get("episode"), int) and isinstance(e.get("success"), bool)
+                            and isinstance(e.get("solve_seconds"), list)):
+                        raise ValueError(f"{self.path}: line {n} is not a journaled episode; delete the "
+                                         "file to evaluate again")
                     self.done[e["episode"]] = (e["success"], e["solve_seconds"])
                 with open(self.path, "r+b") as f:
                     f.truncate(whole)
@@ -327,10 +366,25 @@ class _Journal:
         self._write_line({"episode": number, "success": success, "solve_seconds": solve_seconds})
 
     def _write_line(self, record: dict, mode: str = "a") -> None:
-        with open(self.path, mode) as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        line = json.dumps(record) + "\n"
+        try:
+            with open(self.path, mode) as f:
+                f.write(line)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as err:
+            # A line cut short is dropped on resume; the finished episodes before it stay.
+            raise WriteError(err.errno, f"cannot write {self.path}: {os.strerror(err.errno) if err.errno else err}") from None
+
+
+def _journal_line(path: Path, line: str, number: int) -> dict:
+    try:
+        record = json.loads(line)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: line {number} is not JSON ({err}); delete the file to evaluate again") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: line {number} is not a journal record; delete the file to evaluate again")
+    return record
 
 
 def _differences(theirs: dict, ours: dict) -> list[str]:
@@ -358,11 +412,15 @@ def _write(out: Path, summary: dict) -> None:
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(summary, indent=1))
-    with open(out / "results.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["seed", "success_percent"])
-        w.writerows(zip(summary["seeds"], summary["per_seed"]))
+    atomic_write(out / "results.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=1)))
+
+    def write_csv(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["seed", "success_percent"])
+            w.writerows(zip(summary["seeds"], summary["per_seed"]))
+
+    atomic_write(out / "results.csv", write_csv)
     fig, ax = plt.subplots(figsize=(6, 3))
     ax.bar(range(len(summary["per_seed"])), summary["per_seed"], color="steelblue")
     ax.set_xticks(range(len(summary["seeds"])), [str(x) for x in summary["seeds"]])
@@ -376,5 +434,7 @@ def _write(out: Path, summary: dict) -> None:
                  f"{c['episodes']} episodes per seed", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "success.png", dpi=110)
-    plt.close(fig)
+    try:
+        atomic_write(out / "success.png", lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    finally:
+        plt.close(fig)

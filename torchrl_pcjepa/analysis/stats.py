@@ -107,8 +107,15 @@ def load_eval(path) -> dict:
                if not isinstance(res, dict) or k not in res]
     if missing:
         raise ValueError(f"{file} is not a pcjepa eval results.json: it lacks {', '.join(missing)}")
+    if not isinstance(res["seeds"], list) or not isinstance(res["per_seed"], list):
+        raise ValueError(f"{file}: 'seeds' and 'per_seed' must be lists")
     if len(res["seeds"]) != len(res["per_seed"]):
         raise ValueError(f"{file} has {len(res['seeds'])} seeds but {len(res['per_seed'])} per-seed rates")
+    for seed, rate in zip(res["seeds"], res["per_seed"]):
+        if not (isinstance(rate, (int, float)) and not isinstance(rate, bool) and 0 <= rate <= 100):
+            raise ValueError(f"{file}: the success rate of seed {seed} is {rate!r}, not a percentage in [0, 100]")
+    if not isinstance(res["config"], dict):
+        raise ValueError(f"{file}: 'config' must be an object")
     data = res.get("data")
     journal = file.with_name("episodes.jsonl")
     if data is None and journal.exists():
@@ -121,16 +128,27 @@ def check_same_lists(a: dict, b: dict) -> None:
     """Refuse two evaluations whose start–goal lists differ, naming every setting that differs.
 
     The lists are fixed by the scene, the dataset, the seeds, the episodes per seed and the goal
-    offset; outputs that record the content hash of their task list (``identity.tasks_sha256``) are
-    compared by it, so a dataset re-collected under the same path is caught; for older outputs the
+    offset; outputs that record the content hash of each seed's task list
+    (``tasks_sha256_per_seed``) are compared by it, whatever the order of their seeds, and so are
+    outputs that record the hash of the whole list (``identity.tasks_sha256``) and ran their seeds in
+    the same order, so a dataset re-collected under the same path is caught; for older outputs the
     share of pairs already solved at the start serves as a fingerprint of the lists.
     """
+    per_seed = all(isinstance(r.get("tasks_sha256_per_seed"), dict) for r in (a, b))
+    same_order = list(a["seeds"]) == list(b["seeds"])
+
+    def tasks(r):
+        if per_seed:
+            return r["tasks_sha256_per_seed"]
+        # The whole list's hash follows the seeds' order: it tells only outputs of one order apart.
+        return (r.get("identity") or {}).get("tasks_sha256") if same_order else None
+
     def settings(r):
         c = r["config"]
         return {"scene": r["scene"], "seeds": sorted(r["seeds"]), "episodes per seed": c.get("episodes"),
                 "goal offset": c.get("goal_offset"), "dataset": r["data"],
                 "share of pairs solved at the start": r.get("solved_at_start_percent"),
-                "task list (SHA-256)": (r.get("identity") or {}).get("tasks_sha256")}
+                "task list (SHA-256)": tasks(r)}
 
     sa, sb = settings(a), settings(b)
     unknown = ("dataset", "share of pairs solved at the start", "task list (SHA-256)")  # older outputs lack them
