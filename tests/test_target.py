@@ -187,3 +187,24 @@ def test_a_damaged_head_is_refused(tmp_path):
     card.write_text("{")
     with pytest.raises(TargetHeadError, match="truncated"):
         load_target_head(card)
+
+
+def test_the_seed_fixes_the_heads_initial_weights(reacher_data, reacher_ckpt, tmp_path):
+    cfg = TargetConfig(epochs=1, batch_size=16, seed=3, **SMALL)
+    runs = [train_goal(reacher_ckpt, reacher_data, tmp_path / name, cfg, cache=tmp_path / "cache", progress=False)
+            for name in ("a", "b")]
+    assert runs[0]["val_mse"] == runs[1]["val_mse"]
+    assert (tmp_path / "a" / "head.safetensors").read_bytes() == (tmp_path / "b" / "head.safetensors").read_bytes()
+
+
+def test_a_bad_trainer_state_or_a_non_finite_loss_is_one_clear_error(reacher_data, reacher_ckpt, tmp_path, monkeypatch):
+    cfg = TargetConfig(epochs=1, batch_size=16, **SMALL)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "trainer.pt").write_bytes(b"not a trainer state")
+    with pytest.raises(ValueError, match="trainer.pt is not a readable trainer state"):
+        train_goal(reacher_ckpt, reacher_data, tmp_path / "run", cfg, resume=True, cache=tmp_path / "c",
+                   progress=False)
+    monkeypatch.setattr(TargetHead, "loss", lambda self, *a, **k: torch.tensor(float("nan"), requires_grad=True))
+    with pytest.raises(FloatingPointError, match="training loss is nan in epoch 1"):
+        train_goal(reacher_ckpt, reacher_data, tmp_path / "nan", cfg, cache=tmp_path / "c", progress=False)
+    assert not (tmp_path / "nan" / "head.json").exists()

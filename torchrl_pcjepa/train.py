@@ -224,7 +224,8 @@ def _score(row: dict) -> tuple:
 def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool = False,
           device: str | None = None, max_steps: int | None = None, val_batches: int = 4,
           checkpoint_every: int = 200, progress: bool = True, init_from=None, monitor_pairs: int = 16,
-          monitor_episodes: int = 8, token_cache=None, encoder_from=None, monitor_probe: int = 0) -> dict:
+          monitor_episodes: int = 8, token_cache=None, encoder_from=None, monitor_probe: int = 0,
+          trust: bool = False) -> dict:
     """Train ``cfg`` on the dataset folder ``data`` into the run folder ``out``; return the last log row.
 
     ``max_steps`` stops early (the schedule still spans the whole run), for tests and smoke runs.
@@ -238,7 +239,9 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     each property's ridge R² is logged as ``probe_<property>`` (:class:`~torchrl_pcjepa.monitor.ProbeMonitor`).
     ``token_cache``: where a token
     model's per-frame grids are cached (default ``out/tokens``; one cache serves every run on the
-    same dataset and grid).
+    same dataset and grid). ``trust`` loads ``init_from`` and ``encoder_from`` cards whose
+    ``card_sha256`` is missing or does not match. A non-finite loss stops the run before the step
+    is applied.
     """
     rank, world = _distributed()
     device = torch.device(device or (f"cuda:{rank % torch.cuda.device_count()}"
@@ -280,11 +283,11 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     # none yet, so one command both starts a continuation and resumes it after a kill.
     lineage = {} if saved is None else saved.get("lineage", {})
     if init_from is not None and saved is None:
-        init = load_world_model(init_from)
+        init = load_world_model(init_from, trust=trust)
         _load_init(model, init, cfg, frozen, init_from)
         lineage = _lineage(init.card)
     if encoder_from is not None and saved is None:
-        init = load_world_model(encoder_from)
+        init = load_world_model(encoder_from, trust=trust)
         _load_encoder(model, init, cfg, encoder_from)
         lineage = _lineage(init.card)
     if saved is not None:
@@ -360,6 +363,9 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         batch = windows.sample().to(device)
         with autocast:
             losses = net(batch)
+        if not torch.isfinite(losses["loss"]):
+            raise FloatingPointError(f"{out}: the training loss is {losses['loss'].item()} at step {step + 1}; "
+                                     "the run stops before applying it (the last checkpoint is kept)")
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         grad = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)

@@ -103,17 +103,21 @@ def _episode_subset(train_ids: torch.Tensor, val_ids: torch.Tensor, episodes: in
 
 
 def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, resume: bool = False,
-               cache=None, val_pairs: int = 2048, batch_encode: int = 64, progress: bool = True) -> dict:
+               cache=None, val_pairs: int = 2048, batch_encode: int = 64, progress: bool = True,
+               backbone=None, trust: bool = False) -> dict:
     """Train ``cfg``'s head for the world model ``ckpt`` on the dataset ``data`` into ``out``.
 
     Returns the best epoch's log row. ``episodes`` limits the encoded episodes (drawn by
-    ``cfg.seed``); ``resume`` continues ``out``'s run from its last finished epoch; ``cache`` is the
-    latent cache (default ``out/latents``): heads of one model on one dataset can share one.
+    ``cfg.seed``, which also seeds the head's initial weights and its pairs); ``resume`` continues
+    ``out``'s run from its last finished epoch; ``cache`` is the latent cache (default
+    ``out/latents``): heads of one model on one dataset can share one. ``backbone`` and ``trust``
+    go to :func:`~torchrl_pcjepa.models.load_world_model`. A non-finite target or training loss
+    stops the run before anything of its epoch is saved.
     """
     out = Path(out)
     if (out / "trainer.pt").exists() and not resume:
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    wm = load_world_model(ckpt)
+    wm = load_world_model(ckpt, backbone=backbone, trust=trust)
     ds = open_dataset(data)
     ds.check_scene(wm.scene)
     card = wm.card
@@ -122,11 +126,14 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
     chosen = _episode_subset(train_ids, val_ids, episodes, cfg.seed)
     bounds = ds.episode_bounds[chosen]
     rows = np.concatenate([np.arange(s, s + n) for s, n in bounds.tolist()])
-    key = {"world_model_sha256": card["weights_sha256"],
+    key = {"world_model_sha256": card.get("weights_sha256"),
            "dataset_meta_sha256": _sha256(Path(ds.folder) / "meta.json")}
     latents = torch.from_numpy(encode_rows(wm.model, ds, rows, cache or out / "latents", key, batch_encode,
                                            progress=progress))
     targets = ds.frames["target"][torch.as_tensor(rows)].float()
+    if not torch.isfinite(targets).all():
+        bad = int(rows[int((~torch.isfinite(targets)).any(1).nonzero()[0])])
+        raise FloatingPointError(f"{ds.folder}: the target of row {bad} holds non-finite values")
     starts = torch.cumsum(torch.cat([torch.zeros(1, dtype=torch.int64), bounds[:, 1]]), 0)[:-1]
     cache_bounds = torch.stack([starts, bounds[:, 1]], 1)
     is_val = torch.isin(chosen, val_ids)
@@ -136,11 +143,11 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
     # A point model's own affine; a token model has none, and the scene's (the same numbers) serves.
     geo = SCENE_GEOMETRY[wm.scene]
     ws = card.get("workspace", {"centre": geo.centre, "scale": geo.scale})
+    torch.manual_seed(cfg.seed)  # the head's initial weights, then the shortcut's noise
     head = TargetHead(cfg, wm.scene, latents.shape[1], ws["centre"], ws["scale"], ds.meta.target_dim)
-    head.world_model_sha256 = card["weights_sha256"]
+    head.world_model_sha256 = card.get("weights_sha256")
     train_frames = torch.cat([torch.arange(s, s + n) for s, n in cache_bounds[~is_val].tolist()])
     head.set_statistics(latents[train_frames], targets[train_frames])
-    torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     pairs = PairSampler(cache_bounds[~is_val], cfg.min_offset, cfg.max_offset, gen)
     vi, vj = PairSampler(cache_bounds[is_val], cfg.min_offset, cfg.max_offset,
@@ -153,16 +160,20 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
     epoch, best = 0, None
     state_path, log_path = out / "trainer.pt", out / "log.jsonl"
     if resume and state_path.exists():
-        saved = torch.load(state_path, weights_only=True)
+        saved = _trainer_state(state_path)
         if saved["config"] != cfg.to_dict() or saved["key"] != key or saved["episodes"] != chosen.tolist():
             raise ValueError(f"--resume: {out} was started with another head, world model or dataset")
-        head.load_state_dict(saved["head"])
-        opt.load_state_dict(saved["optimizer"])
-        sched.load_state_dict(saved["scheduler"])
-        if ema is not None:
-            ema.load_state_dict(saved["ema"])
-        gen.set_state(saved["generator"])
-        torch.set_rng_state(saved["torch_rng"])
+        try:
+            head.load_state_dict(saved["head"])
+            opt.load_state_dict(saved["optimizer"])
+            sched.load_state_dict(saved["scheduler"])
+            if ema is not None:
+                ema.load_state_dict(saved["ema"])
+            gen.set_state(saved["generator"])
+            torch.set_rng_state(saved["torch_rng"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"--resume: {state_path} does not fit this head ({err}); delete it to start "
+                             "over") from None
         epoch, best = saved["epoch"], saved["best"]
     if log_path.exists():  # rows of epochs the checkpoint never saved go
         kept = [line for line in log_path.read_text().splitlines() if (_row_epoch(line) or epoch + 1) <= epoch]
@@ -179,6 +190,9 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
             i, j = pairs.sample(cfg.batch_size)
             target = targets[j] + torch.randn(len(j), head.target_dim, generator=gen) * jitter
             loss = head.loss(target, latents[j], latents[i] if cfg.use_z else None, ema)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"{out}: the training loss is {loss.item()} in epoch {epoch + 1}; the "
+                                         "run stops before saving anything of this epoch")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -205,6 +219,25 @@ def train_goal(ckpt, data, out, cfg: TargetConfig, episodes: int | None = None, 
         atomic_write(state_path, lambda tmp: torch.save(state, tmp))
     bar.close()
     return best
+
+
+# What a trainer.pt holds; a file without one of these is not this trainer's.
+_STATE_KEYS = ("config", "key", "episodes", "head", "optimizer", "scheduler", "ema", "generator", "torch_rng",
+               "epoch", "best")
+
+
+def _trainer_state(path: Path) -> dict:
+    """The saved trainer state, refused with one line when the file is not one."""
+    try:
+        saved = torch.load(path, weights_only=True)
+    except Exception as err:  # torch.load raises many types for a damaged or foreign file
+        raise ValueError(f"--resume: {path} is not a readable trainer state ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else ''}); delete it to start over") from None
+    missing = [k for k in _STATE_KEYS if not isinstance(saved, dict) or k not in saved]
+    if missing:
+        raise ValueError(f"--resume: {path} is not a train-goal trainer state (it lacks {', '.join(missing)}); "
+                         "delete it to start over")
+    return saved
 
 
 def _row_epoch(line: str):
