@@ -78,6 +78,7 @@ def _cmd_train(args) -> None:
     from torchrl_pcjepa.models.token_wm import TOKEN_KINDS, token_preset
     from torchrl_pcjepa.train import train
 
+    _register_backbone(args)
     ds = open_dataset(args.data)
     meta = ds.meta
     if args.model in TOKEN_KINDS:
@@ -116,7 +117,7 @@ def _cmd_train(args) -> None:
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
                 max_steps=args.max_steps, init_from=args.init_from, monitor_pairs=args.monitor_pairs,
                 monitor_episodes=args.monitor_episodes, token_cache=args.token_cache,
-                encoder_from=args.encoder_from, monitor_probe=args.monitor_probe)
+                encoder_from=args.encoder_from, monitor_probe=args.monitor_probe, trust=args.trust_card)
     print(train_summary(row, Path(args.out), args.monitor_episodes))
 
 
@@ -141,8 +142,9 @@ def _cmd_train_goal(args) -> None:
     for name in ("epochs", "batch_size", "seed"):
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
+    _register_backbone(args)
     best = train_goal(args.ckpt, args.data, args.out, cfg, episodes=args.episodes, resume=args.resume,
-                      cache=args.cache)
+                      cache=args.cache, trust=args.trust_card)
     out = Path(args.out)
     print(f"{args.head} head{' with z_t' if args.use_z else ''}: best epoch {best['epoch']} (validation "
           f"mse {best['val_mse']:.3f}, goal closer than the current latent on {100 * best['val_closer']:.0f} % "
@@ -160,7 +162,9 @@ def _cmd_eval(args) -> None:
     if cfg.policy == "mpc" and args.ckpt is None:
         raise ValueError("--policy mpc needs --ckpt (a model.json); --policy random needs none")
     args.out = args.out or _eval_out(args)
-    s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers)
+    backbone = _register_backbone(args)
+    s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers, trust=args.trust_card,
+                 backbone=None if backbone is None or args.workers == 1 else backbone)
     solve = f", mean solve {s['solve_seconds_mean']:.2f} s" if s["solve_seconds_mean"] else ""
     print(f"{s['scene']} {args.policy if args.policy == 'random' else args.planner}: success "
           f"{s['mean']:.1f} ± {s['sd']:.1f} % over {len(cfg.seeds)} seeds × {args.episodes} episodes{solve} "
@@ -180,8 +184,9 @@ def _cmd_degrade(args) -> None:
 def _cmd_probe(args) -> None:
     from torchrl_pcjepa.analysis.probe import format_probe_table, probe
 
+    _register_backbone(args)
     s = probe(args.ckpt, args.data, args.out, every=args.every, seed=args.seed,
-              batch_size=args.batch_size, device=args.device, epochs=args.mlp_epochs)
+              batch_size=args.batch_size, device=args.device, epochs=args.mlp_epochs, trust=args.trust_card)
     print(format_probe_table(s))
     print(f"wrote probe.md, probe.csv and probe.png to {args.out} (latents cached in {args.out}/latents)")
 
@@ -189,7 +194,7 @@ def _cmd_probe(args) -> None:
 def _cmd_attention(args) -> None:
     from torchrl_pcjepa.analysis.attention import attention_figure
 
-    s = attention_figure(args.ckpt, args.out, env=args.env, seed=args.seed)
+    s = attention_figure(args.ckpt, args.out, env=args.env, seed=args.seed, trust=args.trust_card)
     print(f"{s['scene']}: {100 * s['moving_attention']:.1f} % of the CLS attention lies on the moving "
           f"entities ({100 * s['moving_returns']:.1f} % of the returns; the tokens' balls hold "
           f"{100 * s['covered_returns']:.0f} % of the returns); wrote {args.out}")
@@ -212,6 +217,20 @@ def _cmd_compare(args) -> None:
     if args.plot:
         save_comparison_png(a, b, r, args.plot)
         print(f"wrote {args.plot}")
+
+
+def _register_backbone(args):
+    """The frozen backbone the user named with ``--backbone module:factory``, imported and registered
+    under that name (a frozen-wm card naming it then finds it); None without the flag. Only a name
+    typed on the command line is ever imported, never one read from a card."""
+    spec = getattr(args, "backbone", None)
+    if spec is None:
+        return None
+    from torchrl_pcjepa.models.token_wm import load_backbone, register_backbone
+
+    net = load_backbone(spec)
+    register_backbone(spec, lambda: net)
+    return net
 
 
 def _bytes_per_frame(ds) -> float:
@@ -276,6 +295,19 @@ class _ShowDefaults(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+def _trust_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trust-card", dest="trust_card", action="store_true",
+                   help="load model and head cards whose card_sha256 is missing or does not match (cards you "
+                   "edited, or written before cards were sealed); their fields are still checked against "
+                   "the weights")
+
+
+def _backbone_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backbone", default=None,
+                   help="frozen-wm cards: 'module:factory' returning the frozen per-point network the card "
+                   "names (the same name); imported because you typed it, never because a card says so")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``pcjepa`` (exposed for tests and documentation)."""
     p = argparse.ArgumentParser(
@@ -323,7 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="point encoder with the SIGReg (LeWM) or action-reconstruction (Delta-JEPA) objective, "
                    "or a token predictor over frozen voxel statistics (Vox-WM) or a frozen backbone's features")
     t.add_argument("--backbone", default=None,
-                   help="frozen-wm: 'module:factory' returning the frozen per-point network (coordinates → features)")
+                   help="frozen-wm: 'module:factory' returning the frozen per-point network (coordinates → features); "
+                   "imported because you typed it: a card only names its backbone")
     t.add_argument("--backbone-features", dest="backbone_features", type=NATURAL, default=0,
                    help="frozen-wm: the backbone's feature width (Utonia: 576)")
     t.add_argument("--token-cache", dest="token_cache", default=None,
@@ -384,6 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frames (every 40th of each episode, at most this many) whose privileged state "
                    "a ridge probe reads from the latent at every epoch's end, logged as probe_<property> "
                    "(0: none)")
+    _trust_flag(t)
     t.set_defaults(func=_cmd_train)
 
     e = command("eval", help="success rates on the paper's start-goal protocol")
@@ -408,6 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="goal latent from the goal scan, or from the 3-D goal target through --goal-ckpt")
     e.add_argument("--goal-ckpt", dest="goal_ckpt", default=None,
                    help="head.json of a target head trained for --ckpt (pcjepa train-goal)")
+    _backbone_flag(e)
+    _trust_flag(e)
     e.set_defaults(func=_cmd_eval)
 
     tg = command("train-goal", help="train a target-to-latent head on a world model's frozen latents")
@@ -427,6 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--cache", default=None,
                     help="latent cache folder (None: OUT/latents); heads of one model and dataset can share one")
     tg.add_argument("--resume", action="store_true", help="continue the run in --out")
+    _backbone_flag(tg)
+    _trust_flag(tg)
     tg.set_defaults(func=_cmd_train_goal)
 
     dg = command("degrade", help="the sensor-degradation sweep (paper Table 3) on the same lists")
@@ -449,6 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--mlp-epochs", dest="mlp_epochs", type=COUNT, default=200,
                     help="most epochs of each MLP probe (the cosine schedule's length; early stopping)")
     pr.add_argument("--device", default="cpu", help="torch device that encodes the frames")
+    _backbone_flag(pr)
+    _trust_flag(pr)
     pr.set_defaults(func=_cmd_probe)
 
     at = command("attention", help="CLS attention rollout drawn on a scan beside the simulator view")
@@ -456,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--env", default=None, help="scene to scan (default: the checkpoint's)")
     at.add_argument("--out", default="attn.png", help="PNG to write")
     at.add_argument("--seed", type=NATURAL, default=0, help="env seed: which start state is scanned")
+    _trust_flag(at)
     at.set_defaults(func=_cmd_attention)
 
     cp = command("compare", help="paired t-test and TOST of two pcjepa eval outputs on the same lists")
@@ -467,12 +508,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# What the library raises, with a message naming the file and the problem, for inputs it refuses:
+# bad values and files (ValueError), paths that are missing, existing, unwritable or on a full disk
+# (OSError), non-finite numbers that stop a run (FloatingPointError). Anything else is a bug and
+# keeps its traceback.
+EXPECTED_ERRORS = (ValueError, OSError, FloatingPointError)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; an expected error is one line on stderr and exit status 2."""
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, KeyError, OSError) as err:  # OSError: missing, existing or unwritable paths
-        print(f"pcjepa {args.command}: error: {err}", file=sys.stderr)
+    except EXPECTED_ERRORS as err:
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"pcjepa {args.command}: error: {message}", file=sys.stderr)
         return 2
     return 0
 

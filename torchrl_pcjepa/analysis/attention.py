@@ -188,14 +188,25 @@ def save_attention_png(path, attention: np.ndarray, cloud: np.ndarray, sensor, r
     plt.close(fig)
 
 
-def attention_figure(ckpt, out, env: str | None = None, seed: int = 0) -> dict:
+def attention_figure(ckpt, out, env: str | None = None, seed: int = 0, trust: bool = False) -> dict:
     """Reset ``env`` (default: the checkpoint's scene) with ``seed``, map the model's CLS attention
-    rollout onto the scan and write the picture to ``out``; returns the share on moving entities."""
+    rollout onto the scan and write the picture to ``out``; returns the share on moving entities.
+    Only a point model has a CLS token: a token model's card is refused. ``trust`` goes to
+    :func:`~torchrl_pcjepa.models.load_world_model`."""
     from torchrl_pcjepa.env import make_env
-    from torchrl_pcjepa.models import load_world_model
+    from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model
+    from torchrl_pcjepa.models.checkpoint import _paths
+    from torchrl_pcjepa.models.token_wm import TOKEN_KINDS
+    from torchrl_pcjepa.models.cards import read_card
     from torchrl_pcjepa.render import TITLES
 
-    wm = load_world_model(ckpt)
+    kind = read_card(_paths(ckpt)[1], CheckpointError, "world-model").get("model")
+    if kind in TOKEN_KINDS:  # refused before loading: a frozen-wm card would need its backbone
+        raise ValueError(f"{ckpt} is a {kind} model: the attention rollout reads a point encoder's CLS "
+                         "attention, and a token model has no encoder to attend")
+    wm = load_world_model(ckpt, trust=trust)
+    if not isinstance(wm.model, PointJEPA):
+        raise ValueError(f"{ckpt} is not a point model: the attention rollout reads a point encoder's CLS attention")
     e = make_env(env or wm.scene, seed=seed)
     wm.check_env(e)
     e.reset()

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from torchrl_pcjepa.atomic import atomic_write
 from torchrl_pcjepa.data.latents import encode_rows
 from torchrl_pcjepa.progress import progress_bar
 
@@ -348,8 +349,9 @@ def _weights_digest(ckpt, card: dict) -> str:
 
 
 def probe(ckpt, data, out="probe", every: int = 10, seed: int = 0, batch_size: int = 64, device="cpu",
-          progress: bool = True, **mlp_kwargs) -> dict:
+          progress: bool = True, backbone=None, trust: bool = False, **mlp_kwargs) -> dict:
     """Probe a checkpoint's latents on a dataset; write ``probe.md``, ``probe.csv`` and ``probe.png``.
+    ``backbone`` and ``trust`` go to :func:`~torchrl_pcjepa.models.load_world_model`.
 
     Returns a summary: ``scene``, ``model``, ``samples`` per split, ``episodes`` per split and the
     :class:`ProbeResult` rows as dicts under ``results``.
@@ -362,7 +364,7 @@ def probe(ckpt, data, out="probe", every: int = 10, seed: int = 0, batch_size: i
     from torchrl_pcjepa.models import load_world_model
 
     ds = open_dataset(data)
-    wm = load_world_model(ckpt, device=device)
+    wm = load_world_model(ckpt, device=device, backbone=backbone, trust=trust)
     if wm.scene != ds.scene:
         raise ValueError(f"checkpoint was trained on scene {wm.scene!r}, the dataset is {ds.scene!r}")
     rows = probe_rows(ds, every)
@@ -416,12 +418,16 @@ def _write(out: Path, summary: dict) -> None:
     from torchrl_pcjepa.render import TITLES
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "probe.md").write_text(format_probe_table(summary) + "\n")
+    atomic_write(out / "probe.md", lambda tmp: tmp.write_text(format_probe_table(summary) + "\n"))
     res = summary["results"]
-    with open(out / "probe.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(res[0]))
-        w.writeheader()
-        w.writerows(res)
+
+    def write_csv(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(res[0]))
+            w.writeheader()
+            w.writerows(res)
+
+    atomic_write(out / "probe.csv", write_csv)
     names = [r["property"] for r in res]
     lin = np.array([r["linear_r2"] for r in res])
     mlp = np.array([r["mlp_r2"] for r in res])
@@ -445,5 +451,5 @@ def _write(out: Path, summary: dict) -> None:
                  "episodes", fontsize=9)
     ax.legend(fontsize=8, loc="upper center", ncol=2, frameon=False)
     fig.tight_layout()
-    fig.savefig(out / "probe.png", dpi=120)
+    atomic_write(out / "probe.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
