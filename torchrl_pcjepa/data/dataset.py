@@ -20,6 +20,7 @@ last one), ``ranges``, ``target``, ``goal_state``, ``is_first``, ``is_last``, ``
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -188,6 +189,10 @@ class Meta:
                 raise DatasetError(f"{path}: {name!r} must be {self.action_dim} finite numbers, got {value!r}")
 
 
+# What posix_fallocate answers on a file system that does not reserve blocks.
+_NO_FALLOCATE = (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL)
+
+
 def _whole(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
@@ -281,7 +286,8 @@ class DatasetWriter:
             try:
                 os.posix_fallocate(fd, start * row, n * row)
             except OSError as err:
-                raise WriteError(err.errno, f"cannot write {path}: {os.strerror(err.errno)}") from None
+                if err.errno not in _NO_FALLOCATE:  # a file system that cannot reserve writes as before
+                    raise WriteError(err.errno, f"cannot write {path}: {os.strerror(err.errno)}") from None
             finally:
                 os.close(fd)
 
