@@ -11,9 +11,10 @@ import numpy as np  # noqa: E402
 
 from torchrl_pcjepa.sensor import SENTINEL  # noqa: E402
 
-__all__ = ["plot_scan", "save_scan_png", "save_strip", "save_episode_png", "ground_mask", "moving_mask"]
+__all__ = ["plot_scan", "save_scan_png", "save_strip", "save_plan_png", "ground_mask", "moving_mask"]
 
 MOVING_COLOUR = "#d62728"
+TARGET_COLOUR = "#ff00ff"  # magenta: apart from red and from every height colour
 
 TITLES = {"tworoom": "Two-Room", "pusht": "Push-T", "reacher": "Reacher3D", "cube": "OGBench Cube"}
 
@@ -112,55 +113,76 @@ def save_strip(path, clouds: list[np.ndarray], sensor, ground_geoms, title: str 
     plt.close(fig)
 
 
-def save_episode_png(path, start: np.ndarray, goal: np.ndarray, executed: list[np.ndarray], sensor,
-                     ground_geoms, distances, radius: float, steps_per_scan: int = 5, title: str = "",
-                     unit: str = "m", goal_points: np.ndarray | None = None,
-                     entity_points: list[np.ndarray] | None = None, distance_every: int = 1) -> None:
-    """An episode at a glance: the start and goal scans, the scans after each executed block (moving
-    entities in red), and the distance to the goal at every env step against the success radius.
+def save_plan_png(path, curves: dict, radius: float, scans: list[tuple], sensor, ground_geoms,
+                  title: str = "", unit: str = "m", goal_points: np.ndarray | None = None,
+                  target_label: str = "target entity") -> None:
+    """Episodes at a glance: the distance to the goal of every episode, one panel per policy, and
+    the scans of one of them.
 
-    ``goal_points`` (k, 3) world positions of the goal's target (e.g. where the cube should end up)
-    are marked in every panel; ``entity_points``, one (k, 3) array per scan (start, goal, then each
-    executed scan), mark where the target entity is in that scan. ``distances`` are taken every
-    ``distance_every`` env steps from step 0.
+    ``curves`` maps a policy's name to its episodes, each ``(env steps, distances, success)``;
+    ``scans`` are that episode's ``(name, sensor-frame cloud, target mask)`` panels, the returns of
+    the target entity (a per-ray mask, e.g. the cube's geom) drawn in their own colour over the
+    other moving entities (red) and the height-coloured scene; ``goal_points`` (k, 3) mark where
+    the target should end up. Ticks fall every block of 5 env steps.
     """
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.lines import Line2D
 
-    scans = [("start", start), ("goal", goal)] + [(f"after step {steps_per_scan * (i + 1)}", c)
-                                                  for i, c in enumerate(executed)]
-    cols = min(len(scans), 4)
-    rows = -(-len(scans) // cols) + 1
-    fig = plt.figure(figsize=(3.2 * cols, 3.0 * rows))
-    for i, (name, cloud) in enumerate(scans):
-        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
+    cols = min(len(scans), 6)
+    scan_rows = -(-len(scans) // cols)
+    fig = plt.figure(figsize=(2.9 * cols, 3.1 * scan_rows + 4.2))
+    grid = fig.add_gridspec(scan_rows + 1, 1, height_ratios=[3.4] + [3.1] * scan_rows, hspace=0.35)
+    top = grid[0].subgridspec(1, len(curves), wspace=0.06)
+    bottom = grid[1:].subgridspec(scan_rows, cols, wspace=0.02)
+    steps_max = max(int(st[-1]) for eps in curves.values() for st, _, _ in eps)
+    d_max = max(float(np.max(d)) for eps in curves.values() for _, d, _ in eps)
+    share = None
+    for k, (name, episodes) in enumerate(curves.items()):
+        ax = fig.add_subplot(top[0, k], sharey=share)
+        share = share or ax
+        for steps, dist, ok in episodes:
+            ax.plot(steps, dist, color="tab:green" if ok else "0.55", lw=1.4 if ok else 0.9,
+                    alpha=0.9 if ok else 0.6, marker="." if ok else None, ms=3)
+        ax.axhline(radius, color="k", ls="--", lw=1)
+        wins = sum(ok for *_, ok in episodes)
+        ax.set_title(f"{name}: {wins} of {len(episodes)} episodes reach the goal", fontsize=9)
+        ax.set_xticks(np.arange(0, steps_max + 1, 5))
+        ax.tick_params(labelsize=7)
+        ax.set_xlim(0, steps_max)
+        ax.set_ylim(0, 1.05 * d_max)
+        ax.set_xlabel("env step (a block of 5 actions per tick)", fontsize=8)
+        if k == 0:
+            ax.set_ylabel(f"{target_label} to its goal ({unit})", fontsize=8)
+        else:
+            ax.tick_params(labelleft=False)
+        ax.grid(alpha=0.25)
+    handles = [Line2D([], [], color="tab:green", marker=".", label="episode that reaches the goal"),
+               Line2D([], [], color="0.55", label="episode that does not"),
+               Line2D([], [], color="k", ls="--", label=f"success radius {radius:g} {unit}")]
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 1 - 0.2 / fig.get_figheight()),
+               ncol=3, fontsize=8, frameon=False)
+    for i, (name, cloud, target) in enumerate(scans):
+        ax = fig.add_subplot(bottom[i // cols, i % cols], projection="3d")
         ax.computed_zorder = False  # markers are drawn over the scan, not sorted into it
-        plot_scan(ax, cloud, sensor, ground_mask(cloud, sensor, ground_geoms), name,
-                  moving=moving_mask(cloud, sensor))
-        if entity_points is not None:
-            e = np.asarray(entity_points[i]).reshape(-1, 3)
-            ax.scatter(e[:, 0], e[:, 1], e[:, 2], s=110, facecolors="none", edgecolors="k", depthshade=False,
-                       linewidths=1.5, label="target entity")
+        moving = moving_mask(cloud, sensor)
+        plot_scan(ax, cloud, sensor, ground_mask(cloud, sensor, ground_geoms), name, moving=moving & ~target)
+        valid = target & ~(cloud == SENTINEL).all(-1)
+        if valid.any():
+            t = sensor.sensor_to_world(cloud[valid].astype(np.float64))
+            ax.scatter(t[:, 0], t[:, 1], t[:, 2], c=TARGET_COLOUR, s=14, linewidths=0, depthshade=False)
         if goal_points is not None:
             g = np.asarray(goal_points).reshape(-1, 3)
-            ax.scatter(g[:, 0], g[:, 1], g[:, 2], s=160, marker="*", c="lime", edgecolors="k",
-                       linewidths=0.6, depthshade=False, label="goal position")
-        if i == 0 and (entity_points is not None or goal_points is not None):
-            ax.legend(fontsize=7, loc="upper left")
+            ax.scatter(g[:, 0], g[:, 1], g[:, 2], s=150, marker="*", c="lime", edgecolors="k",
+                       linewidths=0.6, depthshade=False)
         ax.set_axis_off()
-    ax = fig.add_subplot(rows, 1, rows)
-    d = np.asarray(distances, dtype=float)
-    steps = distance_every * np.arange(len(d))
-    ax.plot(steps, d, marker=".", color="k", label="distance to the goal")
-    ax.axhline(radius, color="tab:green", ls="--", label=f"success radius {radius:g} {unit}")
-    hit = np.flatnonzero(d <= radius)
-    if hit.size:
-        ax.axvline(steps[hit[0]], color="tab:green", alpha=0.4, label=f"within the radius at step {steps[hit[0]]}")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("env step")
-    ax.set_ylabel(f"distance ({unit})")
-    ax.set_ylim(bottom=0)
-    ax.legend(fontsize=8, loc="upper right")
-    fig.suptitle(f"{title}\nred: returns of moving entities; other colours: height", fontsize=10)
-    fig.tight_layout()
+    scan_key = [Line2D([], [], ls="", marker="o", color=TARGET_COLOUR, label=target_label),
+                Line2D([], [], ls="", marker="o", color=MOVING_COLOUR, label="other moving parts (arm)"),
+                Line2D([], [], ls="", marker="*", ms=10, color="lime", markeredgecolor="k",
+                       label=f"goal position of the {target_label}"),
+                Line2D([], [], ls="", marker="o", color=plt.get_cmap("viridis")(0.6),
+                       label="static scene, coloured by height")]
+    fig.legend(handles=scan_key, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10, y=1 - 0.05 / fig.get_figheight())
+    fig.subplots_adjust(left=0.05, right=0.99, top=1 - 0.75 / fig.get_figheight(),
+                        bottom=0.35 / fig.get_figheight())
     fig.savefig(path, dpi=90)
     plt.close(fig)
