@@ -139,7 +139,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results_table.md").write_text(table(results) + "\n")
     (out / "results_rows.json").write_text(json.dumps(results, indent=1) + "\n")
-    plot(results, out / "results.png")
+    # The figure shows the shipped models (the table lists every row): one bar pair per model reads at a glance.
+    plot([r for r in results if r.get("shipped", True)] or results, out / "results.png")
     print(table(results))
     print(f"wrote {out / 'results_table.md'} and {out / 'results.png'}")
 
