@@ -77,3 +77,44 @@ def test_init_from_accepts_a_ground_plane_that_differs_in_the_last_bit(reacher_d
     with pytest.raises(ValueError, match="configuration differs"):
         train(cfg, reacher_ds.folder, tmp_path / "c", progress=False, monitor_pairs=0, max_steps=1,
               init_from=tmp_path / "a" / "model.json")
+
+
+def test_sigreg_frames_give_the_statistic_in_place_of_the_windows(reacher_ds, monkeypatch):
+    import torch
+
+    import torchrl_pcjepa.models.jepa as jepa_module
+    from torchrl_pcjepa.data.windows import TrainingWindows
+
+    seen = []
+    real = jepa_module.sigreg
+    monkeypatch.setattr(jepa_module, "sigreg", lambda z, *a, **k: seen.append(z) or real(z, *a, **k))
+    model = PointJEPA(tiny_config("reacher")).eval()  # no dropout: encodings repeat exactly
+    windows = TrainingWindows(reacher_ds, 4, "train", batch_size=4)
+    batch, extra = windows.sample(), windows.sample_frames(16)
+    assert extra.shape == (16, reacher_ds.meta.num_rays, 3)
+    model.loss(batch)
+    model.loss(batch, extra)
+    assert seen[0].shape == (4, 4, 32)  # per time step, over the 4 windows
+    assert torch.equal(seen[1], model.encode(extra))  # the 16 frames alone
+    # the frames come from the training episodes only
+    val = TrainingWindows(reacher_ds, 4, "val", batch_size=4)
+    episodes = reacher_ds.frames["episode"]
+    assert not set(episodes[val.rows].tolist()) & set(episodes[windows.rows].tolist())
+
+
+def test_training_with_sigreg_frames_resumes_exactly(reacher_ds, tmp_path):
+    import torch
+
+    cfg = _cfg()
+    cfg.train.sigreg_frames = 8
+    kw = {"progress": False, "monitor_pairs": 0}
+    train(cfg, reacher_ds.folder, tmp_path / "whole", **kw)
+    train(cfg, reacher_ds.folder, tmp_path / "cut", max_steps=2, **kw)
+    train(cfg, reacher_ds.folder, tmp_path / "cut", resume=True, **kw)
+    a = torch.load(tmp_path / "whole" / "trainer.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    cfg.train.sigreg_frames = 0
+    train(cfg, reacher_ds.folder, tmp_path / "plain", **kw)
+    c = torch.load(tmp_path / "plain" / "trainer.pt", weights_only=True)["model"]
+    assert not all(torch.equal(a[k], c[k]) for k in a)  # the frames changed what was learnt

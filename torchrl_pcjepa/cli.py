@@ -86,7 +86,8 @@ def _cmd_train(args) -> None:
                            ("--frozen-encoder", "frozen_encoder"), ("--tokens", "tokens"),
                            ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth"),
                            ("--encoder-from", "encoder_from"), ("--min-height", "min_height"),
-                           ("--sigreg-weight", "sigreg_weight"), ("--sigreg-projections", "sigreg_projections")):
+                           ("--sigreg-weight", "sigreg_weight"), ("--sigreg-projections", "sigreg_projections"),
+                           ("--sigreg-frames", "sigreg_frames")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -110,6 +111,10 @@ def _cmd_train(args) -> None:
                 raise SystemExit(f"--{name.replace('_', '-')} sets Point-LeWM's SIGReg term; "
                                  f"{args.model} has no SIGReg")
             setattr(cfg.objective, name, getattr(args, name))
+    if args.sigreg_frames is not None:
+        if cfg.objective.kind != "sigreg":
+            raise SystemExit(f"--sigreg-frames feeds Point-LeWM's SIGReg term; {args.model} has no SIGReg")
+        cfg.train.sigreg_frames = args.sigreg_frames
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
                  "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
         if getattr(args, name) is not None:
@@ -413,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--sigreg-projections", dest="sigreg_projections", type=COUNT, default=None,
                    help="point-lewm: random directions of the SIGReg statistic (None: the preset's; "
                    "the paper's 1,024, the CPU preset's 256)")
+    t.add_argument("--sigreg-frames", dest="sigreg_frames", type=COUNT, default=None,
+                   help="point-lewm: frames drawn independently each step and encoded for SIGReg's "
+                   "statistic alone (None: the statistic over the windows' latents, as the paper)")
     t.add_argument("--monitor-probe", dest="monitor_probe", type=NATURAL, default=0,
                    help="frames (every 40th of each episode, at most this many) whose privileged state "
                    "a ridge probe reads from the latent at every epoch's end, logged as probe_<property> "

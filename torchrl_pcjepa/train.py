@@ -268,6 +268,9 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     if frozen and t.windows_per_clip != 1:
         raise ValueError("windows_per_clip saves encoder passes; a frozen encoder's latents are cached, "
                          "so its windows are drawn independently (windows_per_clip 1)")
+    if t.sigreg_frames and (token or frozen or cfg.objective.kind != "sigreg"):
+        raise ValueError("sigreg_frames feeds Point-LeWM's SIGReg term while its encoder trains; this run "
+                         "has no such term")
     if t.rollout_steps and not frozen:
         raise ValueError("rollout_steps trains the predictor stage (a frozen point encoder's cached latents); "
                          "end to end each window would encode its rollout's frames too")
@@ -362,7 +365,8 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         model.train()
         batch = windows.sample().to(device)
         with autocast:
-            losses = net(batch)
+            extra = windows.sample_frames(t.sigreg_frames).to(device) if t.sigreg_frames else None
+            losses = net(batch, extra) if extra is not None else net(batch)
         if not torch.isfinite(losses["loss"]):
             raise FloatingPointError(f"{out}: the training loss is {losses['loss'].item()} at step {step + 1}; "
                                      "the run stops before applying it (the last checkpoint is kept)")

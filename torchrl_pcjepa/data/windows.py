@@ -145,6 +145,14 @@ class TrainingWindows:
         self.mean = torch.tensor(dataset.meta.action_mean, dtype=torch.float32).repeat(frameskip)
         self.std = torch.tensor(dataset.meta.action_std, dtype=torch.float32).repeat(frameskip)
         self.directions = dataset.directions()
+        bounds = dataset.episode_bounds[ids]
+        self.rows = torch.cat([torch.arange(int(s), int(s) + int(n)) for s, n in bounds.tolist()])
+
+    def sample_frames(self, n: int) -> torch.Tensor:
+        """Clouds ``(n, N, 3)`` of frames drawn uniformly and independently from the split's
+        episodes, with the sampler's generator (so a resumed run draws what it would have)."""
+        pick = self.rows[torch.randint(len(self.rows), (n,), generator=self.sampler.generator)]
+        return ranges_to_cloud(self.dataset.frames["ranges"][pick], self.directions)
 
     def sample(self) -> TensorDict:
         frames, info = self.buffer.sample(return_info=True)  # (B·T) rows from the memory map

@@ -121,6 +121,12 @@ class TrainConfig:
     # steps: with 8, a batch of 32 windows encodes 44 clouds instead of 128 (the encoder is 95 % of
     # a CPU step), and every window's loss is the one it has alone. 1: independent windows (docs/models.md).
     windows_per_clip: int = 1
+    # Point-LeWM: frames drawn independently from the training episodes at every step and encoded
+    # for SIGReg's statistic alone, which then no longer reads the windows' latents. The statistic
+    # is N times a mean, so its pull grows with the frames it sees, and clips' neighbouring frames
+    # are not independent draws; this buys the paper's 128 independent samples for 128 encoder
+    # passes instead of the 512 of 128 windows (docs/models.md). 0: over the windows, as the paper.
+    sigreg_frames: int = 0
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
     seed: int = 0

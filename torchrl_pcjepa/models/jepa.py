@@ -157,12 +157,15 @@ class PointJEPA(nn.Module):
             out[rows] = cost(n, latent_history[rows], action_history[rows], plans[rows], goal[rows])
         return out
 
-    def forward(self, batch: TensorDict) -> dict[str, torch.Tensor]:
+    def forward(self, batch: TensorDict, sigreg_clouds: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """The training losses of a batch of windows (what DDP wraps); see :meth:`loss`."""
-        return self.loss(batch)
+        return self.loss(batch, sigreg_clouds)
 
-    def loss(self, batch: TensorDict) -> dict[str, torch.Tensor]:
+    def loss(self, batch: TensorDict, sigreg_clouds: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Losses on a batch of windows ``point_cloud (B, T, N, 3)``, ``action (B, T, A)``.
+
+        ``sigreg_clouds (M, N, 3)``, independent frames (``TrainConfig.sigreg_frames``), give
+        Point-LeWM's SIGReg statistic in place of the windows' latents.
 
         A batch of clips longer than the training window ``T`` (``TrainConfig.windows_per_clip``)
         is encoded frame by frame once and cut into every window it holds, ``(B·(L − T + 1), T)``:
@@ -193,7 +196,8 @@ class PointJEPA(nn.Module):
                 out["rollout"] = self.rollout_loss(z, a)
                 out["loss"] = pred + out["rollout"]
         elif o.kind == "sigreg":
-            out["sigreg"] = sigreg(z.transpose(0, 1), o.sigreg_projections, o.sigreg_knots)
+            spread = z.transpose(0, 1) if sigreg_clouds is None else self.encode(sigreg_clouds)
+            out["sigreg"] = sigreg(spread, o.sigreg_projections, o.sigreg_knots)
             out["loss"] = pred + o.sigreg_weight * out["sigreg"]
         else:
             n = o.action_horizon
