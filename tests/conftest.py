@@ -14,6 +14,15 @@ def cube_env():
     return make_env("cube", seed=0)
 
 
+@pytest.fixture(scope="module")
+def reacher_ds(tmp_path_factory):
+    """A small Reacher collection (4 episodes of 60 steps) that training tests share per module."""
+    from torchrl_pcjepa.data.collect import collect
+
+    return collect("reacher", 4, tmp_path_factory.mktemp("d") / "reacher", workers=2, max_steps=60,
+                   progress=False)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

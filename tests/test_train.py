@@ -10,18 +10,11 @@ import torch
 import numpy as np
 
 from conftest import condition, tiny_config
-from torchrl_pcjepa.data.collect import collect
 from torchrl_pcjepa.data.dataset import ranges_to_cloud
 from torchrl_pcjepa.data.windows import WindowSampler, aligned_rows
 from torchrl_pcjepa.models import PointJEPA, load_world_model
 from torchrl_pcjepa.monitor import PlanningMonitor
 from torchrl_pcjepa.train import train, warmup_cosine
-
-
-@pytest.fixture(scope="module")
-def reacher_ds(tmp_path_factory):
-    return collect("reacher", 4, tmp_path_factory.mktemp("d") / "reacher", workers=2, max_steps=60,
-                   progress=False)
 
 
 def _cfg():

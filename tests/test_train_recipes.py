@@ -8,16 +8,9 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
-from torchrl_pcjepa.data.collect import collect
 from torchrl_pcjepa.models import PointJEPA
 from torchrl_pcjepa.monitor import ProbeMonitor
 from torchrl_pcjepa.train import train
-
-
-@pytest.fixture(scope="module")
-def reacher_ds(tmp_path_factory):
-    return collect("reacher", 6, tmp_path_factory.mktemp("d") / "reacher", workers=2, max_steps=60,
-                   progress=False)
 
 
 def _cfg():
