@@ -94,6 +94,7 @@ def reacher_ckpt(reacher_data):
     return save_world_model(reacher_data.parent / "model", model, [0.0, 0.0], [1.0, 1.0])
 
 
+@pytest.mark.heavy
 def test_splits_hold_whole_episodes_in_72_8_20_proportion(reacher_data):
     s = episode_splits(np.repeat(np.arange(100), 7), seed=3)
     assert [int(s[k].sum()) // 7 for k in ("train", "val", "test")] == [72, 8, 20]
@@ -109,6 +110,7 @@ def test_splits_hold_whole_episodes_in_72_8_20_proportion(reacher_data):
         episode_splits(np.array([0, 0, 1, 1]))
 
 
+@pytest.mark.heavy
 def test_properties_read_the_state_layouts():
     v = property_values("reacher", np.array([[0.0, np.pi / 2, 0.3, -0.4]]), np.arange(6.0)[None])
     assert np.allclose(v["joint angles (headings)"], [[1, 0, 0, 1]])
@@ -319,6 +321,7 @@ def test_token_cover_refuses_an_all_miss_scan():
         token_cover(torch.full((1, 10, 3), -1.0), tokens=2, radius=0.1)
 
 
+@pytest.mark.heavy
 def test_degrade_sweeps_the_conditions_on_the_same_lists(reacher_data, reacher_ckpt, tmp_path, capsys):
     import json
 
@@ -346,6 +349,7 @@ def test_degrade_sweeps_the_conditions_on_the_same_lists(reacher_data, reacher_c
         degrade(reacher_ckpt, reacher_data, tmp_path / "x", cfg, conditions=conditions[1:])
 
 
+@pytest.mark.heavy
 def test_the_results_table_keeps_rows_whose_evaluations_are_gone(tmp_path):
     script = Path(__file__).resolve().parents[1] / "scripts" / "results.py"
     kept = [{"scene": "tworoom", "model": "tworoom-vox-wm-cpu.json", "kind": "vox-wm", "ours": 82.0,
@@ -383,6 +387,7 @@ def test_results_plot_labels_tell_two_cards_of_one_scene_and_model_apart():
     assert results._variant({**row, "model": "measured/pusht-point-lewm-cpu.json"}) == ""
 
 
+@pytest.mark.heavy
 def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reacher_data, reacher_ckpt):
     """The check plays candidates in the simulator from the dataset's start state; the dataset's own
     actions must land on its goal frame (a recorded float32 state restarts the arm within
@@ -405,6 +410,7 @@ def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reach
     assert data_cost < float(start.group(1)) / 3 and data < float(start.group(2))
 
 
+@pytest.mark.heavy
 def test_oracle_plan_searches_in_the_simulator_and_replays_the_data_to_its_goal(reacher_data, reacher_ckpt):
     """With the simulator as its dynamics, a search on the target distance must end nearer the goal
     than the start, and the dataset's own actions must reach the goal by the scene's success rule
@@ -431,6 +437,7 @@ def test_oracle_plan_searches_in_the_simulator_and_replays_the_data_to_its_goal(
     assert row("margin")[0] in {"0.0", "50.0", "100.0"}
 
 
+@pytest.mark.heavy
 def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path):
     """A noise-free Two-Room expert walks straight at its waypoint, so 25 steps' displacement gives
     their actions whole but where it turns at the door (most windows of the long episodes that hold
@@ -451,6 +458,7 @@ def test_action_info_bounds_the_decoder_by_what_the_state_change_holds(tmp_path)
     assert clean < 0.5 and noisy > 0.8, run.stdout
 
 
+@pytest.mark.heavy
 def test_state_to_latent_finds_what_a_latent_is_a_function_of(tmp_path):
     """Latents made of the fingertip's position alone are explained by that view and not by the
     joint velocities: the script's R² is over the latent's dimensions, from the named state view."""
@@ -477,6 +485,7 @@ def test_state_to_latent_finds_what_a_latent_is_a_function_of(tmp_path):
     assert wrong.returncode != 0 and "not the same run" in wrong.stderr
 
 
+@pytest.mark.heavy
 def test_raised_tokens_read_the_two_room_agent_better_than_all_tokens(tmp_path):
     """The Two-Room agent is the only raised thing that moves: the mean centre code of the tokens
     over it tracks the agent, the mean over every token (mostly floor) much less."""
@@ -494,6 +503,7 @@ def test_raised_tokens_read_the_two_room_agent_better_than_all_tokens(tmp_path):
     assert raised > 0.4 and raised > every + 0.2, run.stdout
 
 
+@pytest.mark.heavy
 def test_the_supervised_encoder_saves_a_card_a_predictor_stage_starts_from(tmp_path):
     """`supervised_ceiling.py --out` writes a model whose latent is the one its head read; a frozen-
     encoder stage starts from it and keeps that encoder, so the planner can be asked about it, and

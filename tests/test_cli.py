@@ -2,6 +2,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from envs import make_scene
 from torchrl_pcjepa.cli import main
 
@@ -18,6 +20,7 @@ def test_stats_prints_our_numbers_beside_the_paper(capsys):
     assert "| tworoom | 20 |" in out and "ground %" in out
 
 
+@pytest.mark.heavy
 def test_unknown_scene_is_named():
     r = subprocess.run([sys.executable, "-m", "torchrl_pcjepa.cli", "render", "pong"],
                        capture_output=True, text=True)
@@ -118,6 +121,7 @@ def test_bad_counts_are_refused_before_anything_is_created(tmp_path, capsys):
     assert dict(args.policy) == {"noise_max": 0.6, "commit": 8}
 
 
+@pytest.mark.heavy
 def test_eval_output_folders_do_not_collide(tmp_path, capsys, monkeypatch):
     from torchrl_pcjepa.data.collect import collect
 
@@ -137,6 +141,7 @@ def test_eval_output_folders_do_not_collide(tmp_path, capsys, monkeypatch):
     assert _eval_out(args) == str(Path("eval") / "cube-point-lewm-cpu-mppi")
 
 
+@pytest.mark.heavy
 def test_user_mistakes_get_one_line_and_no_traceback(tmp_path, capsys):
     import pytest
 
@@ -226,6 +231,7 @@ def test_every_option_of_every_command_says_what_it_does():
     assert silent == []
 
 
+@pytest.mark.heavy
 def test_train_tokens_and_predictor_depth_set_the_point_model(tmp_path, monkeypatch):
     import pytest
 

@@ -25,6 +25,7 @@ def tworoom_ds(tmp_path_factory):
                    progress=False)
 
 
+@pytest.mark.heavy
 def test_collected_rows_reproduce_the_env(tworoom_ds):
     ds = tworoom_ds
     assert len(ds) == sum(n for _, n, _ in ds.meta.episodes)
@@ -102,6 +103,7 @@ def _children(pid: int) -> list[int]:
     return [k for k in kids if Path(f"/proc/{k}/stat").read_text().split()[2] != "Z"]
 
 
+@pytest.mark.heavy
 def test_a_killed_collection_resumes_with_no_episode_lost_or_duplicated(tmp_path):
     out = tmp_path / "killed"
     proc = _run_collect(out, 12)
@@ -131,6 +133,7 @@ def test_a_killed_collection_resumes_with_no_episode_lost_or_duplicated(tmp_path
     assert resumed.frames["episode"].unique().tolist() == list(range(12))
 
 
+@pytest.mark.heavy
 def test_policy_arguments_reach_the_workers_and_fix_the_dataset(tmp_path):
     """collect's policy arguments change the episodes, are recorded, and a resume with others is refused."""
     plain = collect("pusht", 2, tmp_path / "plain", seed=0, workers=1, max_steps=20, progress=False)
@@ -213,6 +216,7 @@ def _write_hdf5(path, name, rng, episodes=(7, 5)):
     return state
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", ["tworoom", "pusht", "reacher"])
 def test_resense_an_hdf5_file_row_aligned(name, tmp_path, rng):
     state = _write_hdf5(tmp_path / "in.h5", name, rng)
@@ -226,6 +230,7 @@ def test_resense_an_hdf5_file_row_aligned(name, tmp_path, rng):
         np.testing.assert_array_equal(ds.frames["ranges"][row].numpy(), expected)
 
 
+@pytest.mark.heavy
 def test_resense_our_own_dataset_reproduces_it(tworoom_ds, tmp_path):
     again = resense(tworoom_ds.folder, "tworoom", tmp_path / "again", progress=False)
     assert torch.equal(again.frames["ranges"], tworoom_ds.frames["ranges"])
@@ -264,6 +269,7 @@ def test_bad_hdf5_episode_indexes_are_refused_before_anything_is_written(tmp_pat
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.heavy
 def test_a_collection_killed_before_its_first_meta_leaves_nothing_to_refuse(tmp_path, monkeypatch):
     from torchrl_pcjepa.data import dataset
 
@@ -281,6 +287,7 @@ def test_a_collection_killed_before_its_first_meta_leaves_nothing_to_refuse(tmp_
     assert len(ds) == 11 and [p.name for p in tmp_path.iterdir()] == ["r"]
 
 
+@pytest.mark.heavy
 def test_a_large_collection_lays_out_its_files_without_holding_them_in_memory(tmp_path):
     # 150,000 planned rows of 100x100 scans are 6 GB of frames: laying them out must not build
     # them in memory first (a 2000-episode Push-T collection was killed for memory that way).

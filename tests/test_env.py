@@ -54,6 +54,7 @@ def test_reset_to_a_recorded_state_round_trips(name, cube_env, rng):
     np.testing.assert_array_equal(out["goal_target"].numpy(), env.target_of(goal))
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", LIGHT)
 def test_rollouts_batch_in_parallel_processes(name):
     penv = ParallelEnv(2, functools.partial(make_env, name), mp_start_method="spawn")

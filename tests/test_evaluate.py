@@ -14,6 +14,7 @@ def ds(tmp_path_factory):
     return collect("reacher", 3, tmp_path_factory.mktemp("d") / "r", workers=2, max_steps=60, progress=False)
 
 
+@pytest.mark.heavy
 def test_start_goal_lists_are_fixed_per_seed_and_25_steps_apart(ds):
     a, b = start_goal_pairs(ds, 0, 20), start_goal_pairs(ds, 0, 20)
     assert np.array_equal(a, b) and not np.array_equal(a, start_goal_pairs(ds, 1, 20))
@@ -44,6 +45,7 @@ def test_mpc_protocol_runs_with_a_checkpoint(ds, tmp_path):
     assert s["episodes"] == 1 and s["solve_seconds_mean"] > 0
 
 
+@pytest.mark.heavy
 def test_an_mpc_episode_depends_only_on_its_seed(ds):
     import torch
 
@@ -134,6 +136,7 @@ def test_seeds_default_to_the_papers_and_parse_counts_and_lists():
         parse_seeds("1,1")
 
 
+@pytest.mark.heavy
 def test_a_replaced_checkpoint_or_dataset_is_not_mixed_into_a_journal(ds, tmp_path):
     import shutil
 

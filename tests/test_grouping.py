@@ -188,6 +188,7 @@ def test_the_encoder_draws_fps_starts_only_while_training_when_configured():
     assert torch.equal(jepa.encode(cloud), jepa.encode(cloud))  # evaluation: the first point, always
 
 
+@pytest.mark.heavy
 def test_grouping_leaves_torch_on_the_threads_it_was_given():
     # numba's OpenMP kernels once reset the process's threads to every core: torch asked for one
     # thread ran on two, and beside other jobs its small matrix products ran 100x slower

@@ -106,6 +106,7 @@ def _reacher_windows(steps, gen, b=6):
     return TensorDict({"point_cloud": torch.stack(clouds), "action": torch.stack(acts)}, [b, steps])
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("model,steps", [("point-lewm", 4), ("point-delta-jepa", 6)])
 def test_a_few_hundred_steps_cut_the_prediction_loss_without_collapse(model, steps):
     torch.manual_seed(0)

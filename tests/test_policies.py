@@ -153,6 +153,7 @@ def test_tworoom_action_repeat(scenes):
 
 
 # -- Push-T ------------------------------------------------------------------------------------------
+@pytest.mark.heavy
 def test_pusht_expert_moves_and_turns_the_tee(scenes):
     scene, policy = get_scene(scenes, "pusht"), make_policy("pusht")
     rng = np.random.default_rng(0)
@@ -182,6 +183,7 @@ def test_pusht_expert_walks_around_the_tee(scenes):
     assert states[-1, 3] < 256.0 - 15.0  # and the T went up
 
 
+@pytest.mark.heavy
 def test_pusht_expert_with_noise_max_mixes_clean_and_noisy_episodes(scenes):
     """Each episode draws its noise std in [noise, noise_max]; the step noise follows that level."""
     scene = get_scene(scenes, "pusht")
@@ -227,6 +229,7 @@ def test_reacher_actions_uniform(scenes):
 
 
 # -- Cube --------------------------------------------------------------------------------------------
+@pytest.mark.heavy
 def test_cube_oracle_reaches_target(scenes):
     scene, policy = get_scene(scenes, "cube"), make_policy("cube", retarget=False)
     rng = np.random.default_rng(0)
@@ -238,6 +241,7 @@ def test_cube_oracle_reaches_target(scenes):
     assert np.mean(reached) >= 0.8 and np.mean(final) >= 0.8  # measured 20/20 and 20/20
 
 
+@pytest.mark.heavy
 def test_cube_play_oracle_moves_the_cube_between_tasks(scenes):
     """ogbench's generator gives a new target after every plan, so the cube keeps moving all episode."""
     scene, policy = get_scene(scenes, "cube"), make_policy("cube")

@@ -40,6 +40,7 @@ def resensed(request, tmp_path_factory):
     return name, _columns(path), ds
 
 
+@pytest.mark.heavy
 def test_rows_are_resensed_in_place(resensed):
     name, cols, ds = resensed
     _, state_keys, _, _ = FILES[name]
@@ -81,6 +82,7 @@ def test_legacy_tworoom_file_is_refused_with_its_reason(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.heavy
 def test_file_without_outcome_columns(tmp_path):
     # A file that records no terminated/truncated: episodes end cut, with an unknown outcome.
     src = _columns(DATA / "swm_pusht.h5")

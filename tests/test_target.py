@@ -139,6 +139,7 @@ def test_the_shortcut_samples_one_of_the_latents_a_target_shares():
     assert 0.3 < share < 0.7
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("kind, use_z", [("mlp", True), ("shortcut", False)])
 def test_train_goal_learns_resumes_and_serves_only_its_world_model(reacher_data, reacher_ckpt, tmp_path, kind, use_z):
     cfg = TargetConfig(head=kind, use_z=use_z, epochs=8, batch_size=16, ema=0.9, lr=3e-3, **SMALL)

@@ -129,6 +129,7 @@ def tworoom_ds(tmp_path_factory):
                    progress=False)
 
 
+@pytest.mark.heavy
 def test_vox_wm_trains_on_cached_grids_and_resumes(tworoom_ds, tmp_path):
     cfg = token_preset("cpu", "tworoom")
     cfg.train.epochs, cfg.train.steps_per_epoch, cfg.train.batch_size = 2, 3, 8

@@ -29,6 +29,7 @@ def test_schedule_warms_up_then_decays_to_zero():
     assert f(505) == pytest.approx(0.5, abs=0.01) and f(999) < 1e-4
 
 
+@pytest.mark.heavy
 def test_training_logs_checkpoints_and_reloads(reacher_ds, tmp_path):
     row = train(_cfg(), reacher_ds.folder, tmp_path / "run", progress=False, monitor_pairs=4,
                 monitor_episodes=1)
@@ -58,6 +59,7 @@ def test_action_spread_reads_zero_for_a_predictor_that_ignores_the_actions(reach
     assert monitor(jepa, mean, std)["action_spread"] == row["action_spread"]  # the same draws each call
 
 
+@pytest.mark.heavy
 def test_resume_continues_exactly_where_the_checkpoint_left(reacher_ds, tmp_path):
     kw = {"progress": False, "monitor_pairs": 0}
     train(_cfg(), reacher_ds.folder, tmp_path / "whole", **kw)
@@ -93,6 +95,7 @@ def test_a_dataset_of_another_scene_is_refused(reacher_ds, tmp_path):
         train(tiny_config("tworoom"), reacher_ds.folder, tmp_path / "x", progress=False)
 
 
+@pytest.mark.heavy
 def test_two_gloo_processes_train_data_parallel(reacher_ds, tmp_path):
     tests = Path(__file__).parent
     env = {**os.environ, "PYTHONPATH": f"{tests}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
@@ -140,6 +143,7 @@ def test_a_trainer_state_carrying_code_is_refused_unrun(reacher_ds, tmp_path):
     assert not marker.exists()
 
 
+@pytest.mark.heavy
 def test_init_from_starts_from_saved_weights_with_a_fresh_schedule(reacher_ds, tmp_path):
     kw = {"progress": False, "monitor_pairs": 0}
     train(_cfg(), reacher_ds.folder, tmp_path / "a", **kw)
@@ -160,6 +164,7 @@ def test_init_from_starts_from_saved_weights_with_a_fresh_schedule(reacher_ds, t
         train(other, reacher_ds.folder, tmp_path / "c", init_from=tmp_path / "a" / "model.json", **kw)
 
 
+@pytest.mark.heavy
 def test_encoder_from_starts_a_delta_jepa_in_a_lewm_latent_space(reacher_ds, tmp_path):
     kw = {"progress": False, "monitor_pairs": 0}
     train(_cfg(), reacher_ds.folder, tmp_path / "lewm", **kw)
@@ -230,6 +235,7 @@ def test_the_schedule_can_outlast_the_run(reacher_ds, tmp_path):
         train(cfg, reacher_ds.folder, tmp_path / "bad", progress=False, monitor_pairs=0)
 
 
+@pytest.mark.heavy
 def test_a_run_killed_before_its_first_trainer_state_restarts(reacher_ds, tmp_path):
     kw = {"progress": False, "monitor_pairs": 0}
     train(_cfg(), reacher_ds.folder, tmp_path / "whole", **kw)
@@ -256,6 +262,7 @@ def test_a_run_on_clips_trains_and_its_card_records_them(reacher_ds, tmp_path):
         train(cfg, reacher_ds.folder, tmp_path / "odd", progress=False, monitor_pairs=0)
 
 
+@pytest.mark.heavy
 def test_a_frozen_encoder_stage_trains_only_the_predictor_on_aligned_latents(reacher_ds, tmp_path):
     kw = {"progress": False, "monitor_pairs": 0}
     train(_cfg(), reacher_ds.folder, tmp_path / "a", **kw)

@@ -19,6 +19,7 @@ def _cfg():
     return cfg
 
 
+@pytest.mark.heavy
 def test_probe_monitor_reads_every_property_on_held_out_episodes(reacher_ds):
     mon = ProbeMonitor(reacher_ds, every=2, frames=100)
     assert len(mon.rows) == 100
@@ -95,6 +96,7 @@ def test_sigreg_frames_give_the_statistic_in_place_of_the_windows(reacher_ds, mo
     assert not set(episodes[val.rows].tolist()) & set(episodes[windows.rows].tolist())
 
 
+@pytest.mark.heavy
 def test_training_with_sigreg_frames_resumes_exactly(reacher_ds, tmp_path):
     import torch
 
