@@ -143,14 +143,14 @@ class ProbeMonitor:
         self.values = property_values(dataset.scene, picked["state"].numpy(), picked["target"].numpy())
         self.splits = episode_splits(picked["episode"].numpy(), seed)
         self.rows, self.batch_size = rows, batch_size
-        self.clouds = dataset  # encoded lazily, a batch at a time: a few thousand scans do not fit twice
+        self.dataset = dataset  # scans are read a batch at a time at each call, not held
 
     def __call__(self, model) -> dict:
         from torchrl_pcjepa.analysis.probe import fit_ridge, r2_score
 
         model = model.eval()
-        directions = self.clouds.directions()
-        ranges = self.clouds.frames["ranges"]
+        directions = self.dataset.directions()
+        ranges = self.dataset.frames["ranges"]
         device = next(model.parameters()).device
         with torch.no_grad():
             z = torch.cat([model.encode(ranges_to_cloud(ranges[torch.as_tensor(b)], directions).to(device)).cpu()

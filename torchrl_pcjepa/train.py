@@ -366,7 +366,7 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         batch = windows.sample().to(device)
         with autocast:
             extra = windows.sample_frames(t.sigreg_frames).to(device) if t.sigreg_frames else None
-            losses = net(batch, extra) if extra is not None else net(batch)
+            losses = net(batch, extra)
         if not torch.isfinite(losses["loss"]):
             raise FloatingPointError(f"{out}: the training loss is {losses['loss'].item()} at step {step + 1}; "
                                      "the run stops before applying it (the last checkpoint is kept)")
