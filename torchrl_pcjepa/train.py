@@ -365,8 +365,11 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         model.train()
         batch = windows.sample().to(device)
         with autocast:
-            extra = windows.sample_frames(t.sigreg_frames).to(device) if t.sigreg_frames else None
-            losses = net(batch, extra)
+            # Only Point-LeWM takes extra SIGReg frames (checked above); token models take the batch alone.
+            if t.sigreg_frames:
+                losses = net(batch, windows.sample_frames(t.sigreg_frames).to(device))
+            else:
+                losses = net(batch)
         if not torch.isfinite(losses["loss"]):
             raise FloatingPointError(f"{out}: the training loss is {losses['loss'].item()} at step {step + 1}; "
                                      "the run stops before applying it (the last checkpoint is kept)")
