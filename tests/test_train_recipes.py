@@ -113,3 +113,32 @@ def test_training_with_sigreg_frames_resumes_exactly(reacher_ds, tmp_path):
     train(cfg, reacher_ds.folder, tmp_path / "plain", **kw)
     c = torch.load(tmp_path / "plain" / "trainer.pt", weights_only=True)["model"]
     assert not all(torch.equal(a[k], c[k]) for k in a)  # the frames changed what was learnt
+
+
+@pytest.mark.heavy
+def test_encoder_lr_scale_moves_the_encoder_at_its_own_rate_and_resumes_exactly(reacher_ds, tmp_path):
+    import torch
+
+    kw = {"progress": False, "monitor_pairs": 0}
+    torch.manual_seed(_cfg().train.seed)
+    start = PointJEPA(_cfg()).state_dict()  # the weights train() starts from at this seed
+    moved = {}
+    for scale in (1.0, 10.0):
+        cfg = _cfg()
+        cfg.train.encoder_lr_scale = scale
+        train(cfg, reacher_ds.folder, tmp_path / f"s{scale}", **kw)
+        saved = torch.load(tmp_path / f"s{scale}" / "trainer.pt", weights_only=True)
+        moved[scale] = sum((saved["model"][k] - start[k]).abs().sum().item()
+                           for k in start if k.startswith("encoder.") and start[k].is_floating_point())
+    lrs = [g["lr"] for g in saved["optimizer"]["param_groups"]]
+    assert len(lrs) == 2 and lrs[0] == pytest.approx(10 * lrs[1])
+    assert moved[10.0] > 3 * moved[1.0]
+    cfg = _cfg()
+    cfg.train.encoder_lr_scale = 10.0
+    train(cfg, reacher_ds.folder, tmp_path / "cut", max_steps=2, **kw)
+    train(cfg, reacher_ds.folder, tmp_path / "cut", resume=True, **kw)
+    b = torch.load(tmp_path / "cut" / "trainer.pt", weights_only=True)["model"]
+    assert all(torch.equal(saved["model"][k], b[k]) for k in b)
+    cfg.train.frozen_encoder = True
+    with pytest.raises(ValueError, match="encoder_lr_scale"):
+        train(cfg, reacher_ds.folder, tmp_path / "frozen", init_from=tmp_path / "cut" / "model.json", **kw)

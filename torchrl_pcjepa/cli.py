@@ -87,7 +87,7 @@ def _cmd_train(args) -> None:
                            ("--rollout-steps", "rollout_steps"), ("--predictor-depth", "predictor_depth"),
                            ("--encoder-from", "encoder_from"), ("--min-height", "min_height"),
                            ("--sigreg-weight", "sigreg_weight"), ("--sigreg-projections", "sigreg_projections"),
-                           ("--sigreg-frames", "sigreg_frames")):
+                           ("--sigreg-frames", "sigreg_frames"), ("--encoder-lr-scale", "encoder_lr_scale")):
             if getattr(args, name) is not None:
                 raise SystemExit(f"{flag} applies to the point models; token models train on cached grids")
         cfg = token_preset(args.preset, meta.scene, args.model, meta.action_dim, args.backbone,
@@ -116,7 +116,7 @@ def _cmd_train(args) -> None:
             raise SystemExit(f"--sigreg-frames feeds Point-LeWM's SIGReg term; {args.model} has no SIGReg")
         cfg.train.sigreg_frames = args.sigreg_frames
     for name in ("epochs", "schedule_epochs", "batch_size", "lr", "steps_per_epoch", "seed", "precision",
-                 "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps"):
+                 "fps_start", "windows_per_clip", "frozen_encoder", "rollout_steps", "encoder_lr_scale"):
         if getattr(args, name) is not None:
             setattr(cfg.train, name, getattr(args, name))
     row = train(cfg, args.data, args.out, resume=args.resume, device=args.device,
@@ -421,6 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--sigreg-frames", dest="sigreg_frames", type=COUNT, default=None,
                    help="point-lewm: frames drawn independently each step and encoded for SIGReg's "
                    "statistic alone (None: the statistic over the windows' latents, as the paper)")
+    t.add_argument("--encoder-lr-scale", dest="encoder_lr_scale", type=float, default=None,
+                   help="point models: the encoder's learning rate as a multiple of --lr (None: 1, one rate "
+                   "for every part, as the paper)")
     t.add_argument("--monitor-probe", dest="monitor_probe", type=NATURAL, default=0,
                    help="frames (every 40th of each episode, at most this many) whose privileged state "
                    "a ridge probe reads from the latent at every epoch's end, logged as probe_<property> "

@@ -320,8 +320,19 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
     schedule = (t.schedule_epochs or t.epochs) * steps_per_epoch
     if schedule < total:
         raise ValueError(f"schedule_epochs {t.schedule_epochs} is shorter than the {t.epochs} epochs run")
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=t.lr,
-                            weight_decay=t.weight_decay)
+    if not t.encoder_lr_scale > 0:
+        raise ValueError(f"encoder_lr_scale must be > 0, got {t.encoder_lr_scale}")
+    if t.encoder_lr_scale != 1.0 and (token or frozen):
+        raise ValueError("encoder_lr_scale sets the learning rate of a point encoder that trains; "
+                         "this run's encoder is frozen or not learnt")
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    groups: list = trainable
+    if t.encoder_lr_scale != 1.0:
+        # One group per rate; a run at one rate keeps the single group its trainer.pt was saved with.
+        encoder = {id(p) for p in model.encoder.parameters()}
+        groups = [{"params": [p for p in trainable if id(p) in encoder], "lr": t.lr * t.encoder_lr_scale},
+                  {"params": [p for p in trainable if id(p) not in encoder], "lr": t.lr}]
+    opt = torch.optim.AdamW(groups, lr=t.lr, weight_decay=t.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(schedule, t.warmup))
     step, best = 0, None
     if resume and saved is None and rank == 0:
@@ -385,7 +396,7 @@ def train(cfg: WorldModelConfig | TokenWorldModelConfig, data, out, resume: bool
         calib = None
         if end_of_epoch:
             calib = calibrated(model, windows)
-            row = {"step": step, "epoch": step / steps_per_epoch, "lr": sched.get_last_lr()[0],
+            row = {"step": step, "epoch": step / steps_per_epoch, "lr": sched.get_last_lr()[-1],
                    "grad_norm": float(grad), "seconds": time.time() - t0,
                    **{f"train_{k}": v.item() for k, v in losses.items() if k != "latents"},
                    **_validate(calib, val, val_batches, device, autocast)}

@@ -127,6 +127,10 @@ class TrainConfig:
     # are not independent draws; this buys the paper's 128 independent samples for 128 encoder
     # passes instead of the 512 of 128 windows (docs/models.md). 0: over the windows, as the paper.
     sigreg_frames: int = 0
+    # The point encoder's learning rate as a multiple of ``lr`` (the predictor, its projectors and
+    # the action embedder keep ``lr``). The paper trains all parts at one rate; a CPU run takes ~1 %
+    # of its steps, and the encoder's weights are what move least in that budget (docs/models.md).
+    encoder_lr_scale: float = 1.0
     val_fraction: float = 0.1
     steps_per_epoch: int | None = None  # None: one pass over the training windows' start frames
     seed: int = 0
