@@ -35,7 +35,7 @@ from torchrl_pcjepa.atomic import WriteError, atomic_write
 from torchrl_pcjepa.paths import recorded_path
 from torchrl_pcjepa.data.dataset import open_dataset
 from torchrl_pcjepa.versions import package_versions
-from torchrl_pcjepa.workers import process_pool
+from torchrl_pcjepa.workers import process_pool, usable_cores
 from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
@@ -253,11 +253,13 @@ def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.n
 
 
 def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progress: bool = True,
-             trust: bool = False, backbone=None) -> dict:
+             trust: bool = False, backbone=None, threads: int | None = None) -> dict:
     """Run the protocol; write ``results.json``, ``results.csv`` and ``success.png`` into ``out``.
 
     ``trust`` and ``backbone`` go to :func:`~torchrl_pcjepa.models.load_world_model` (and ``trust``
-    to the target head's loading)."""
+    to the target head's loading). With ``workers > 1`` each worker process runs torch on
+    ``threads`` threads (None: the usable cores shared among the workers, at least one each), so
+    the workers do not run more threads than there are cores (benchmarks/eval.py)."""
     ds = open_dataset(data)
     if cfg.policy == "mpc" and ckpt is None:
         raise ValueError("--policy mpc needs --ckpt")
@@ -298,7 +300,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     args = [[ckpt] * len(todo), [ds.scene] * len(todo), [cfg] * len(todo), [t[1] for t in todo],
             [t[2] for t in todo], [t[3] for t in todo], [trust] * len(todo), [backbone] * len(todo)]
     if workers > 1 and todo:
-        pool = process_pool(workers)
+        pool = process_pool(workers, threads or max(1, usable_cores() // workers))
         outcomes = pool.map(run_episode, *args)
     else:
         pool, outcomes = None, map(run_episode, *args)

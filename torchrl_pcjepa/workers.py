@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 
-__all__ = ["process_pool", "die_with_parent"]
+__all__ = ["process_pool", "die_with_parent", "usable_cores"]
 
 
 def die_with_parent(parent: int) -> None:
@@ -28,7 +28,25 @@ def die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def process_pool(workers: int) -> cf.ProcessPoolExecutor:
-    """A spawn-context process pool whose workers die with this process."""
-    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
-                                  initargs=(os.getpid(),))
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _start_worker(parent: int, threads: int | None) -> None:
+    die_with_parent(parent)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def process_pool(workers: int, threads: int | None = None) -> cf.ProcessPoolExecutor:
+    """A spawn-context process pool whose workers die with this process.
+
+    ``threads``: torch's intra-op threads in each worker (None: torch's default, every core, so
+    that ``workers`` processes run ``workers`` times as many threads as there are cores)."""
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_start_worker,
+                                  initargs=(os.getpid(), threads))
