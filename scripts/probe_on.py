@@ -1,6 +1,6 @@
 """Probe model cards on one dataset's frames exactly as ``pcjepa train --monitor-probe`` does.
 
-    python scripts/probe_on.py CARD [CARD ...] --data data/pusht [--frames 3000] [--seed 0]
+    python scripts/probe_on.py CARD [CARD ...] --data data/pusht [--frames 3000] [--seed 0] [--trust-card]
 
 A run trained on another collection probes its latent on its own frames while it trains; this
 reads every card on the same frames and splits instead (every 40th frame of each episode, at most
@@ -25,11 +25,13 @@ def main() -> None:
     ap.add_argument("--data", required=True)
     ap.add_argument("--frames", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--trust-card", action="store_true",
+                    help="load cards written before cards were sealed (no card_sha256)")
     args = ap.parse_args()
     ds = open_dataset(args.data)
     monitor = ProbeMonitor(ds, frames=args.frames, seed=args.seed)
     for card in args.cards:
-        wm = load_world_model(card)
+        wm = load_world_model(card, trust=args.trust_card)
         if wm.card["scene"] != ds.scene:
             raise SystemExit(f"{card} was trained on {wm.card['scene']!r}; {args.data} is {ds.scene!r}")
         with torch.no_grad():
