@@ -11,6 +11,7 @@ property; a run whose latent starts holding a property and loses it shows as a f
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
@@ -41,10 +42,14 @@ def main() -> None:
     if any(len(r) != 2 for r in runs):
         ap.error("name each run as LABEL=RUN_DIR")
     fig, axes = plt.subplots(1, len(args.properties), figsize=(4.2 * len(args.properties), 3.6), sharey=True)
-    styles = ["-o", "--s", "-^", "--D", "-v", "--x"]
-    for (label, run), style in zip(runs, styles):
+    # Every run gets its own colour (matplotlib's ten, then the tab20 pairs) and a marker and line
+    # style that cycle, so no run beyond the styles' count is dropped.
+    colours = [plt.get_cmap("tab10")(i % 10) if len(runs) <= 10 else plt.get_cmap("tab20")(i % 20)
+               for i in range(len(runs))]
+    styles = itertools.cycle(["-o", "--s", "-^", "--D", "-v", "--x", "-P", "--*"])
+    for (label, run), style, colour in zip(runs, styles, colours):
         for ax, (x, y) in zip(axes, curves(Path(run), args.properties).values()):
-            ax.plot(x, y, style, label=label, ms=4)
+            ax.plot(x, y, style, label=label, ms=4, color=colour)
     for ax, prop in zip(axes, args.properties):
         ax.set_title(prop, fontsize=9)
         ax.set_xlabel("training windows seen", fontsize=8)
@@ -55,7 +60,7 @@ def main() -> None:
     fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=min(4, len(runs)), fontsize=8,
                frameon=False)
     fig.suptitle(args.title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
+    fig.tight_layout(rect=(0, 0.06 + 0.04 * -(-len(runs) // 4), 1, 0.95))
     fig.savefig(args.out, dpi=110)
     plt.close(fig)
     print(f"wrote {args.out}")

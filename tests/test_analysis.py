@@ -533,3 +533,33 @@ def test_the_supervised_encoder_saves_a_card_a_predictor_stage_starts_from(tmp_p
           monitor_episodes=0)
     resumed = load_world_model(tmp_path / "stage" / "model.json").card
     assert resumed["step"] == 2 and resumed["supervised_state"] == saved.card["supervised_state"]
+
+
+def test_probe_curves_draws_every_run_it_is_given(tmp_path, monkeypatch):
+    """Eight runs, more than the marker styles: each one is drawn in every panel."""
+    import importlib.util
+
+    import matplotlib.axes
+
+    runs = []
+    for i in range(8):
+        run = tmp_path / f"run{i}"
+        run.mkdir()
+        (run / "model.json").write_text(json.dumps({"config": {"train": {"batch_size": 32}}}))
+        rows = [{"step": s, "probe_agent position": 0.1 * i, "probe_block angle (heading)": 0.0}
+                for s in (250, 500)]
+        (run / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        runs.append(f"R{i}={run}")
+    drawn = []
+    plot = matplotlib.axes.Axes.plot
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot",
+                        lambda self, *a, **kw: drawn.append(kw.get("label")) or plot(self, *a, **kw))
+    spec = importlib.util.spec_from_file_location(
+        "probe_curves", Path(__file__).resolve().parents[1] / "scripts" / "probe_curves.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setattr(sys, "argv", ["probe_curves.py", *runs, "--properties", "agent position",
+                                      "block angle (heading)", "--out", str(tmp_path / "curves.png")])
+    script.main()
+    assert sorted(drawn) == sorted([f"R{i}" for i in range(8)] * 2)
+    assert (tmp_path / "curves.png").stat().st_size > 0
