@@ -170,6 +170,10 @@ def test_probe_command_writes_its_table_and_resumes_from_its_cache(reacher_data,
     assert (out / "probe.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     csv_rows = (out / "probe.csv").read_text().splitlines()
     assert csv_rows[0].startswith("property,unit,dims,linear_mse,linear_r2") and len(csv_rows) == 5
+    record = json.loads((out / "probe.json").read_text())
+    assert record["versions"]["torch"] == torch.__version__ and not Path(record["checkpoint"]).is_absolute()
+    assert not Path(record["data"]).is_absolute() and len(record["dataset_meta_sha256"]) == 64
+    assert [r["property"] for r in record["results"]] == [p.name for p in PROPERTIES["reacher"]]
 
     cached = out / "latents" / "00000000.npy"
     kept = cached.stat().st_mtime_ns

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,8 +31,10 @@ import torch
 from torch import nn
 
 from torchrl_pcjepa.atomic import atomic_write
+from torchrl_pcjepa.paths import recorded_path
 from torchrl_pcjepa.data.latents import encode_rows
 from torchrl_pcjepa.progress import progress_bar
+from torchrl_pcjepa.versions import package_versions
 
 __all__ = ["Property", "PROPERTIES", "property_values", "probe_rows", "episode_splits", "RidgeProbe",
            "fit_ridge", "MLPProbe", "fit_mlp", "r2_score", "ProbeResult", "run_probes", "encode_rows",
@@ -350,7 +353,8 @@ def _weights_digest(ckpt, card: dict) -> str:
 
 def probe(ckpt, data, out="probe", every: int = 10, seed: int = 0, batch_size: int = 64, device="cpu",
           progress: bool = True, backbone=None, trust: bool = False, **mlp_kwargs) -> dict:
-    """Probe a checkpoint's latents on a dataset; write ``probe.md``, ``probe.csv`` and ``probe.png``.
+    """Probe a checkpoint's latents on a dataset; write ``probe.md``, ``probe.csv``, ``probe.png`` and
+    ``probe.json`` (the summary, with the weights' and dataset's hashes and the package versions).
     ``backbone`` and ``trust`` go to :func:`~torchrl_pcjepa.models.load_world_model`.
 
     Returns a summary: ``scene``, ``model``, ``samples`` per split, ``episodes`` per split and the
@@ -378,7 +382,10 @@ def probe(ckpt, data, out="probe", every: int = 10, seed: int = 0, batch_size: i
     splits = episode_splits(episodes, seed)
     units = {p.name: p.unit for p in PROPERTIES[ds.scene]}
     results = run_probes(latents, values, splits, units, progress, seed, **mlp_kwargs)
-    summary = {"scene": ds.scene, "model": wm.card["model"], "checkpoint": str(ckpt), "data": str(data),
+    summary = {"scene": ds.scene, "model": wm.card["model"], "checkpoint": recorded_path(ckpt),
+               "data": recorded_path(data), "weights_sha256": key["checkpoint_sha256"],
+               "dataset_meta_sha256": hashlib.sha256((Path(data) / "meta.json").read_bytes()).hexdigest(),
+               "versions": package_versions(), "seed": seed,
                "every": every, "latent_dim": int(latents.shape[1]),
                "samples": {k: int(m.sum()) for k, m in splits.items()},
                "episodes": {k: len(np.unique(episodes[m])) for k, m in splits.items()},
@@ -419,6 +426,7 @@ def _write(out: Path, summary: dict) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "probe.md", lambda tmp: tmp.write_text(format_probe_table(summary) + "\n"))
+    atomic_write(out / "probe.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=1) + "\n"))
     res = summary["results"]
 
     def write_csv(tmp: Path) -> None:
