@@ -476,3 +476,19 @@ def test_an_eval_journal_records_versions_and_resumes_under_others(dataset, tmp_
     assert summary["versions"] == package_versions()
     assert json.loads((out / "results.json").read_text())["versions"] == package_versions()
     assert set(summary["tasks_sha256_per_seed"]) == {"1", "2"}
+
+
+@pytest.mark.heavy
+def test_degrade_refuses_an_unsealed_card_unless_trusted(point_card, dataset, tmp_path, capsys):
+    from torchrl_pcjepa.analysis.degrade import CONDITIONS, degrade
+    from torchrl_pcjepa.evaluate import EvalConfig
+
+    edited = _edit_card(point_card, tmp_path / "e.json", step=99)
+    argv = ["degrade", "--ckpt", str(edited), "--data", str(dataset), "--seeds", "1", "--episodes", "1",
+            "--out", str(tmp_path / "d")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--trust-card" in err[0]
+    rows = degrade(edited, dataset, tmp_path / "t", EvalConfig(seeds=(1,), episodes=1), progress=False,
+                   conditions=CONDITIONS[:1], trust=True)
+    assert [r["kind"] for r in rows] == ["clean"]

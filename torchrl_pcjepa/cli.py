@@ -181,7 +181,7 @@ def _cmd_degrade(args) -> None:
     from torchrl_pcjepa.evaluate import EvalConfig, parse_seeds
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner)
-    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers)
+    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers, trust=args.trust_card)
     print((Path(args.out) / "degrade.md").read_text(), end="")
     print(f"wrote degrade.md, degrade.csv and degrade.png to {args.out} (one eval folder per condition)")
 
@@ -486,6 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--episodes", type=COUNT, default=50, help="start-goal pairs per seed")
     dg.add_argument("--workers", type=COUNT, default=1, help="processes, each running whole episodes")
     dg.add_argument("--out", default="degrade", help="folder for the table, the plot and one eval per condition")
+    _trust_flag(dg)
     dg.set_defaults(func=_cmd_degrade)
 
     pr = command("probe", help="ridge and MLP probes from a model's latent to privileged state")
