@@ -142,3 +142,27 @@ def test_encoder_lr_scale_moves_the_encoder_at_its_own_rate_and_resumes_exactly(
     cfg.train.frozen_encoder = True
     with pytest.raises(ValueError, match="encoder_lr_scale"):
         train(cfg, reacher_ds.folder, tmp_path / "frozen", init_from=tmp_path / "cut" / "model.json", **kw)
+
+
+@pytest.mark.heavy
+def test_probe_on_reads_a_card_as_the_training_monitor_does(reacher_ds, tmp_path):
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from torchrl_pcjepa.models import load_world_model, save_world_model
+
+    torch.manual_seed(0)
+    card = save_world_model(tmp_path / "m", PointJEPA(_cfg()).eval(), [0.0, 0.0], [1.0, 1.0], step=1)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "probe_on.py"
+    run = subprocess.run([sys.executable, str(script), str(card), "--data", str(reacher_ds.folder), "--frames", "200"],
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    printed = dict(re.findall(r"([a-z ()]+)=(-?[0-9.]+)", run.stdout.split(str(card), 1)[1]))
+    expected = ProbeMonitor(reacher_ds, frames=200, seed=0)(load_world_model(card).model)
+    assert {k.strip(): float(v) for k, v in printed.items()} == pytest.approx(
+        {k[len("probe_"):]: round(v, 3) for k, v in expected.items()}, abs=1e-3)
