@@ -71,6 +71,63 @@ def test_an_mpc_episode_depends_only_on_its_seed(ds):
     assert len(first[1]) == len(again[1]) and 1 <= len(first[1]) <= cfg.budget // 25  # a solve per 5 blocks
 
 
+@pytest.mark.heavy
+def test_batched_episodes_plan_exactly_what_they_plan_alone(ds, tmp_path):
+    import torch
+
+    from torchrl_pcjepa import make_env
+    from torchrl_pcjepa.evaluate import mpc_policy, play_episode, play_episodes
+    from torchrl_pcjepa.planning import mpc_env
+
+    cfg = EvalConfig()
+    torch.manual_seed(0)
+    model = PointJEPA(tiny_config("reacher")).eval()
+    mean, std = torch.tensor(ds.meta.action_mean), torch.tensor(ds.meta.action_std)
+    env, policy = mpc_policy(make_env("reacher", max_episode_steps=10 * cfg.budget), model, mean, std, cfg)
+    envs = [env] + [mpc_env(make_env("reacher", max_episode_steps=10 * cfg.budget), policy) for _ in range(2)]
+    states = ds.frames["state"].numpy()
+    (s0, g0), (s1, _), (s2, g2) = start_goal_pairs(ds, 0, 3)
+    # The middle episode starts at its goal: it succeeds at its first step and leaves the batch,
+    # while the other two keep planning from their own generators.
+    starts, goals, seeds = [states[s0], states[s1], states[s2]], [states[g0], states[s1], states[g2]], [11, 12, 13]
+    alone = []
+    for start, goal, seed in zip(starts, goals, seeds):
+        ok, times = play_episode(env, policy, cfg, start, goal, seed)
+        alone.append((ok, len(times), env.base_env.scene.get_state().copy()))
+    together = play_episodes(envs, policy, cfg, starts, goals, seeds)
+    assert [ok for ok, _ in together] == [ok for ok, _, _ in alone] and together[1][0]
+    assert [len(t) for _, t in together] == [n for _, n, _ in alone]
+    for e, (ok, _, state) in zip(envs, alone):
+        if not ok:
+            np.testing.assert_array_equal(e.base_env.scene.get_state(), state)
+
+    card = save_world_model(tmp_path / "m", model, ds.meta.action_mean, ds.meta.action_std)
+    run = EvalConfig(seeds=(0,), episodes=3)
+    one = evaluate(ds.folder, run, ckpt=card, out=tmp_path / "one", progress=False)
+    three = evaluate(ds.folder, run, ckpt=card, out=tmp_path / "three", progress=False, batch=3)
+    assert one["per_seed"] == three["per_seed"] and three["episodes"] == 3
+
+
+def test_batched_evaluation_is_refused_where_it_would_change_the_plans(ds, tmp_path):
+    import torch
+
+    from torchrl_pcjepa.planning import CEMConfig, LatentCEM, LatentEnv
+
+    card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("reacher")).eval(),
+                            ds.meta.action_mean, ds.meta.action_std)
+    with pytest.raises(ValueError, match="torchrl-cem planner draws from torch's global generator"):
+        evaluate(ds.folder, EvalConfig(episodes=2, planner="torchrl-cem"), ckpt=card, progress=False, batch=2)
+    with pytest.raises(ValueError, match="at least 1"):
+        evaluate(ds.folder, EvalConfig(episodes=2), ckpt=card, progress=False, batch=0)
+    model = PointJEPA(tiny_config("reacher")).eval()
+    latent = LatentEnv(model, torch.zeros(2), torch.ones(2))
+    planner = LatentCEM(latent, CEMConfig(samples=8, iterations=1, top_k=2))
+    planner.set_seeds([1, 2, 3])
+    z = torch.zeros(model.latent_dim)
+    with pytest.raises(ValueError, match="3 per-environment generators .* batch of 2"):
+        planner(torch.stack([latent.initial_state(z, z)] * 2))
+
+
 def test_bad_protocols_are_named(ds, tmp_path):
     card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("tworoom")).eval(), [0, 0], [1, 1])
     with pytest.raises(ValueError, match="trained on scene 'tworoom', the dataset is 'reacher'"):

@@ -169,7 +169,7 @@ def _cmd_eval(args) -> None:
     args.out = args.out or _eval_out(args)
     backbone = _register_backbone(args)
     s = evaluate(args.data, cfg, ckpt=args.ckpt, out=args.out, workers=args.workers, trust=args.trust_card,
-                 backbone=None if backbone is None or args.workers == 1 else backbone)
+                 backbone=None if backbone is None or args.workers == 1 else backbone, batch=args.batch)
     solve = f", mean solve {s['solve_seconds_mean']:.2f} s" if s["solve_seconds_mean"] else ""
     print(f"{s['scene']} {args.policy if args.policy == 'random' else args.planner}: success "
           f"{s['mean']:.1f} ± {s['sd']:.1f} % over {len(cfg.seeds)} seeds × {args.episodes} episodes{solve} "
@@ -181,7 +181,7 @@ def _cmd_degrade(args) -> None:
     from torchrl_pcjepa.evaluate import EvalConfig, parse_seeds
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner)
-    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers, trust=args.trust_card)
+    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers, trust=args.trust_card, batch=args.batch)
     print((Path(args.out) / "degrade.md").read_text(), end="")
     print(f"wrote degrade.md, degrade.csv and degrade.png to {args.out} (one eval folder per condition)")
 
@@ -305,6 +305,12 @@ def _trust_flag(p: argparse.ArgumentParser) -> None:
                    help="load model and head cards whose card_sha256 is missing or does not match (cards you "
                    "edited, or written before cards were sealed); their fields are still checked against "
                    "the weights")
+
+
+def _batch_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batch", type=COUNT, default=1,
+                   help="episodes each process plays in lockstep, their CEM solves in one planner call "
+                   "(our planner only; each episode keeps its own seeded draws, docs/planning.md)")
 
 
 def _backbone_flag(p: argparse.ArgumentParser) -> None:
@@ -443,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=COUNT, default=50, help="start-goal pairs per seed")
     e.add_argument("--budget", type=COUNT, default=50, help="env steps per episode")
     e.add_argument("--workers", type=COUNT, default=1, help="processes, each running whole episodes")
+    _batch_flag(e)
     e.add_argument("--out", default=None, help="output folder (None: eval/ and a name from the model or policy)")
     e.add_argument("--noise", type=float, default=0.0,
                    help="range noise, a fraction of the frame's extent (paper: 0.0025, 0.005)")
@@ -485,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--seeds", default="10", help="as for pcjepa eval")
     dg.add_argument("--episodes", type=COUNT, default=50, help="start-goal pairs per seed")
     dg.add_argument("--workers", type=COUNT, default=1, help="processes, each running whole episodes")
+    _batch_flag(dg)
     dg.add_argument("--out", default="degrade", help="folder for the table, the plot and one eval per condition")
     _trust_flag(dg)
     dg.set_defaults(func=_cmd_degrade)

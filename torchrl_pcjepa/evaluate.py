@@ -39,7 +39,7 @@ from torchrl_pcjepa.workers import process_pool, usable_cores
 from torchrl_pcjepa.progress import progress_bar
 
 __all__ = ["EvalConfig", "PAPER_SEEDS", "parse_seeds", "start_goal_pairs", "evaluate", "run_episode",
-           "mpc_policy", "play_episode", "perturbed", "run_identity", "seed_task_hashes"]
+           "mpc_policy", "play_episode", "play_episodes", "run_episodes", "perturbed", "run_identity", "seed_task_hashes"]
 
 PAPER_SEEDS = (1, 25, 35, 36, 40, 42, 65, 80, 83, 99)
 
@@ -198,14 +198,19 @@ def mpc_policy(env, model, action_mean, action_std, cfg: EvalConfig, goal_head=N
     return mpc_env(env, policy, None if goal_head is None else TargetToLatent(goal_head)), policy
 
 
-def _setup(ckpt, scene: str, cfg: EvalConfig, trust: bool = False, backbone=None):
+def _setup(ckpt, scene: str, cfg: EvalConfig, trust: bool = False, backbone=None, copies: int = 1):
+    """This worker's ``copies`` envs for ``cfg`` (each its own scene, degradations and latent
+    transforms) and the one policy they share (None for Random), built once and kept."""
     key = (ckpt, scene, cfg.planner, cfg.policy, cfg.noise, cfg.dropout, cfg.scope, cfg.goal_ckpt, trust)
-    if key not in _WORKER:
-        from torchrl_pcjepa.env import make_env
+    from torchrl_pcjepa.env import make_env
 
-        env = perturbed(make_env(scene, max_episode_steps=10 * cfg.budget), cfg)
+    def real_env():
+        return perturbed(make_env(scene, max_episode_steps=10 * cfg.budget), cfg)
+
+    if key not in _WORKER:
+        env = real_env()
         if cfg.policy == "random":
-            _WORKER[key] = (env, None)
+            _WORKER[key] = ([env], None, None)
         else:
             from torchrl_pcjepa.models import load_world_model
 
@@ -215,8 +220,15 @@ def _setup(ckpt, scene: str, cfg: EvalConfig, trust: bool = False, backbone=None
                 from torchrl_pcjepa.models.target import load_target_head
 
                 head = load_target_head(cfg.goal_ckpt, wm, trust=trust)
-            _WORKER[key] = mpc_policy(env, wm.model, wm.action_mean, wm.action_std, cfg, head)
-    return _WORKER[key]
+            env, policy = mpc_policy(env, wm.model, wm.action_mean, wm.action_std, cfg, head)
+            _WORKER[key] = ([env], policy, head)
+    envs, policy, head = _WORKER[key]
+    if policy is not None:
+        from torchrl_pcjepa.planning import TargetToLatent, mpc_env
+
+        while len(envs) < copies:
+            envs.append(mpc_env(real_env(), policy, None if head is None else TargetToLatent(head)))
+    return envs[:copies], policy
 
 
 def play_episode(env, policy, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,
@@ -245,21 +257,86 @@ def play_episode(env, policy, cfg: EvalConfig, start: np.ndarray, goal: np.ndarr
     return bool(rollout["next", "terminated"].any()), policy.solve_times
 
 
+def play_episodes(envs, policy, cfg: EvalConfig, starts, goals, seeds) -> list[tuple[bool, list[float]]]:
+    """Several protocol episodes in lockstep, one per env of ``envs`` (each an :func:`mpc_env` of
+    ``policy``), their CEM solves batched into one planner call: ``(success, solve seconds)`` each.
+
+    Each episode draws its candidates from its own generator seeded by its number
+    (:meth:`LatentMPC.set_seeds`) and leaves the batch when it ends, so it plans what it plans
+    alone in :func:`play_episode`, up to the summation order of the batched matrix products
+    (benchmarks/eval.py counts the episodes whose outcome is unchanged). An episode's solve seconds
+    are its share of each batched call (the call's wall time over the envs in it).
+    """
+    from torchrl.envs.utils import step_mdp
+
+    if not len(envs) == len(starts) == len(goals) == len(seeds):
+        raise ValueError(f"{len(envs)} envs for {len(starts)} starts, {len(goals)} goals and {len(seeds)} seeds")
+    if cfg.budget % policy.frameskip:
+        raise ValueError(f"the budget of {cfg.budget} env steps is not a whole number of the model's "
+                         f"{policy.frameskip}-step blocks")
+    policy.set_seeds(seeds)
+    tds = []
+    for env, start, goal, seed in zip(envs, starts, goals, seeds):
+        torch.manual_seed(seed)  # as play_episode: what draws from the global generator at reset
+        _reseed_perturbations(env, seed)
+        td = TensorDict({"state": torch.from_numpy(start), "goal_state": torch.from_numpy(goal)}, [])
+        tds.append(env.reset(td, set_state=True))
+    success, times = [False] * len(envs), [[] for _ in envs]
+    active = list(range(len(envs)))
+    for _ in range(cfg.budget // policy.frameskip):
+        solved = len(policy.solve_times)
+        acted = policy(torch.stack([tds[i] for i in active]))
+        if len(policy.solve_times) > solved:
+            for i in active:
+                times[i].append(policy.solve_times[-1] / len(active))
+        still = []
+        for j, i in enumerate(active):
+            td = envs[i].step(acted[j])
+            if td["next", "terminated"].any():
+                success[i] = True
+            elif not td["next", "done"].any():
+                tds[i] = step_mdp(td, keep_other=True, exclude_action=False)
+                still.append(j)
+        if len(still) < len(active):
+            policy.keep_rows(still)
+            active = [active[j] for j in still]
+        if not active:
+            break
+    return list(zip(success, times))
+
+
 def run_episode(ckpt, scene: str, cfg: EvalConfig, start: np.ndarray, goal: np.ndarray,
                 seed: int, trust: bool = False, backbone=None) -> tuple[bool, list[float]]:
     """One evaluation episode of a checkpoint (or Random): ``(success, CEM solve times in seconds)``."""
-    env, policy = _setup(ckpt, scene, cfg, trust, backbone)
+    (env,), policy = _setup(ckpt, scene, cfg, trust, backbone)
     return play_episode(env, policy, cfg, start, goal, seed)
 
 
+def run_episodes(ckpt, scene: str, cfg: EvalConfig, starts, goals, seeds, trust: bool = False,
+                 backbone=None) -> list[tuple[bool, list[float]]]:
+    """Several evaluation episodes of a checkpoint with their solves batched (:func:`play_episodes`);
+    Random's, which plan nothing, one after another."""
+    if cfg.policy == "random" or len(seeds) == 1:
+        return [run_episode(ckpt, scene, cfg, s, g, n, trust, backbone) for s, g, n in zip(starts, goals, seeds)]
+    envs, policy = _setup(ckpt, scene, cfg, trust, backbone, copies=len(seeds))
+    return play_episodes(envs, policy, cfg, starts, goals, seeds)
+
+
 def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progress: bool = True,
-             trust: bool = False, backbone=None, threads: int | None = None) -> dict:
+             trust: bool = False, backbone=None, threads: int | None = None, batch: int = 1) -> dict:
     """Run the protocol; write ``results.json``, ``results.csv`` and ``success.png`` into ``out``.
 
     ``trust`` and ``backbone`` go to :func:`~torchrl_pcjepa.models.load_world_model` (and ``trust``
     to the target head's loading). With ``workers > 1`` each worker process runs torch on
     ``threads`` threads (None: the usable cores shared among the workers, at least one each), so
-    the workers do not run more threads than there are cores (benchmarks/eval.py)."""
+    the workers do not run more threads than there are cores (benchmarks/eval.py). ``batch``
+    episodes run in lockstep with their CEM solves in one planner call (:func:`play_episodes`;
+    our planner only); the journal then advances a batch at a time."""
+    if batch < 1:
+        raise ValueError(f"batch is a number of episodes planned together, at least 1, got {batch}")
+    if batch > 1 and cfg.policy == "mpc" and cfg.planner != "ours":
+        raise ValueError(f"--batch {batch}: the {cfg.planner} planner draws from torch's global generator, "
+                         "so batched episodes would plan otherwise than alone; use --batch 1")
     ds = open_dataset(data)
     if cfg.policy == "mpc" and ckpt is None:
         raise ValueError("--policy mpc needs --ckpt")
@@ -297,18 +374,21 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
                desc=f"evaluating {cfg.policy if cfg.policy == 'random' else cfg.planner}",
                disable=not progress)
     ckpt = None if ckpt is None else str(ckpt)
-    args = [[ckpt] * len(todo), [ds.scene] * len(todo), [cfg] * len(todo), [t[1] for t in todo],
-            [t[2] for t in todo], [t[3] for t in todo], [trust] * len(todo), [backbone] * len(todo)]
+    chunks = [todo[i:i + batch] for i in range(0, len(todo), batch)]
+    n = len(chunks)
+    args = [[ckpt] * n, [ds.scene] * n, [cfg] * n, [[t[1] for t in c] for c in chunks],
+            [[t[2] for t in c] for c in chunks], [[t[3] for t in c] for c in chunks], [trust] * n, [backbone] * n]
     if workers > 1 and todo:
         pool = process_pool(workers, threads or max(1, usable_cores() // workers))
-        outcomes = pool.map(run_episode, *args)
+        outcomes = pool.map(run_episodes, *args)
     else:
-        pool, outcomes = None, map(run_episode, *args)
-    for (*_, number), (ok, ts) in zip(todo, outcomes):
-        done[number] = (bool(ok), ts)
-        if journal is not None:
-            journal.append(number, bool(ok), ts)
-        bar.update(1)
+        pool, outcomes = None, map(run_episodes, *args)
+    for chunk, results in zip(chunks, outcomes):
+        for (*_, number), (ok, ts) in zip(chunk, results):
+            done[number] = (bool(ok), ts)
+            if journal is not None:
+                journal.append(number, bool(ok), ts)
+            bar.update(1)
         bar.set_postfix(success=f"{np.mean([x[0] for x in done.values()]):.2f}")
     if pool is not None:
         pool.shutdown()

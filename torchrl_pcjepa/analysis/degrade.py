@@ -48,10 +48,11 @@ CONDITIONS = [Condition("clean"), *[
 
 
 def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, progress: bool = True,
-            conditions=CONDITIONS, trust: bool = False) -> list[dict]:
+            conditions=CONDITIONS, trust: bool = False, batch: int = 1) -> list[dict]:
     """Evaluate ``ckpt`` under every condition; write ``degrade.csv``, ``degrade.md`` and
-    ``degrade.png`` into ``out`` and return one row per condition. ``trust`` goes to
-    :func:`~torchrl_pcjepa.evaluate.evaluate` (cards without a matching ``card_sha256``).
+    ``degrade.png`` into ``out`` and return one row per condition. ``trust`` and ``batch`` go to
+    :func:`~torchrl_pcjepa.evaluate.evaluate` (cards without a matching ``card_sha256``; episodes
+    planned together).
 
     Each row holds the mean and standard deviation of the per-seed success, the share of the clean
     success it keeps (``relative_percent``) and, for a degraded condition, the paired comparison with
@@ -69,7 +70,8 @@ def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, pr
     runs = []
     for cond in conditions:
         runs.append(evaluate(data, replace(cfg, noise=cond.noise, dropout=cond.dropout, scope=cond.scope),
-                             ckpt=ckpt, out=out / cond.slug, workers=workers, progress=progress, trust=trust))
+                             ckpt=ckpt, out=out / cond.slug, workers=workers, progress=progress, trust=trust,
+                             batch=batch))
     clean = runs[0]
     rows = []
     for cond, run in zip(conditions, runs):

@@ -68,6 +68,11 @@ class LatentCEM(MPCPlannerBase):
         cfg: the CEM settings (the paper's, docs/planning.md, by default).
         seed: seeds the planner's own generator (:meth:`set_seed` restarts it).
 
+    A batch of environments draws its candidates from one generator, or, after
+    :meth:`set_seeds`, each environment from its own: row ``i`` of a batch then plans exactly
+    what it would plan alone from seed ``seeds[i]``, so several episodes can share one planner
+    call without changing any of them (``evaluate(batch=...)``).
+
     Examples:
         >>> from torchrl_pcjepa.models import PointJEPA, preset
         >>> env = LatentEnv(PointJEPA(preset("cpu", "tworoom")).eval(), torch.zeros(2), torch.ones(2))
@@ -88,7 +93,7 @@ class LatentCEM(MPCPlannerBase):
         self.precision = self.cfg.precision
         if self.precision == "auto":
             self.precision = "bf16" if fast_bf16(env.device) else "fp32"
-        self.generator = torch.Generator(device=env.device).manual_seed(seed)
+        self.generators = [torch.Generator(device=env.device).manual_seed(seed)]
         self._rollout_model = (copy.deepcopy(env.jepa).to(torch.bfloat16).eval()
                                if self.precision == "bf16" else env.jepa)
         self.low, self.high = env.action_spec.space.low, env.action_spec.space.high
@@ -99,8 +104,29 @@ class LatentCEM(MPCPlannerBase):
         return self.cfg.horizon
 
     def set_seed(self, seed: int) -> None:
-        """Restart the generator, so that an episode's plans do not depend on the episodes planned before it."""
-        self.generator.manual_seed(seed)
+        """One generator for the whole batch, restarted at ``seed``, so that an episode's plans do
+        not depend on the episodes planned before it."""
+        self.set_seeds([seed])
+
+    def set_seeds(self, seeds) -> None:
+        """One generator per environment of the batches to come (row ``i`` draws from ``seeds[i]``'s)."""
+        self.generators = [torch.Generator(device=self.env.device).manual_seed(int(s)) for s in seeds]
+
+    def keep_rows(self, rows) -> None:
+        """Keep the per-environment generators of ``rows`` only, in that order (environments
+        whose episodes ended leave the batch)."""
+        if len(self.generators) == 1:
+            return
+        self.generators = [self.generators[i] for i in rows]
+
+    def _noise(self, b: int, shape: tuple[int, ...]) -> torch.Tensor:
+        gens, device = self.generators, self.env.device
+        if len(gens) == 1:
+            return torch.randn(b, *shape, generator=gens[0], device=device)
+        if len(gens) != b:
+            raise ValueError(f"the planner holds {len(gens)} per-environment generators (set_seeds) for a "
+                             f"batch of {b} environments; set_seed gives the whole batch one generator")
+        return torch.stack([torch.randn(*shape, generator=g, device=device) for g in gens])
 
     def terminal_cost(self, td: TensorDictBase, plans: torch.Tensor) -> torch.Tensor:
         """The model's plan cost of plans ``(B, S, H, A)`` from the states in ``td`` (batch B)."""
@@ -117,7 +143,7 @@ class LatentCEM(MPCPlannerBase):
         mean = torch.zeros(b, 1, c.horizon, a, device=device)
         std = torch.full_like(mean, c.init_std)
         for it in range(c.iterations):
-            eps = torch.randn(b, c.samples, c.horizon, a, generator=self.generator, device=device)
+            eps = self._noise(b, (c.samples, c.horizon, a))
             eps[:, 0] = 0  # sample 0 is the current mean
             plans = mean + std * eps
             if c.clip:

@@ -256,6 +256,19 @@ class LatentMPC(TensorDictModuleBase):
         if isinstance(self.planner, LatentCEM):
             self.planner.set_seed(seed)
 
+    def set_seeds(self, seeds) -> None:
+        """Give each environment of the batches to come its own planner generator (ours only),
+        so that a batch plans for each environment what it would plan alone from its seed."""
+        if not isinstance(self.planner, LatentCEM):
+            raise TypeError(f"{type(self.planner).__name__} draws from torch's global generator: it "
+                            "cannot give each environment of a batch its own stream")
+        self.planner.set_seeds(seeds)
+
+    def keep_rows(self, rows) -> None:
+        """Keep the planner generators of the environments ``rows`` (see :meth:`LatentCEM.keep_rows`)."""
+        if isinstance(self.planner, LatentCEM):
+            self.planner.keep_rows(rows)
+
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The policy's state in the env: ``plan`` (H, A) and ``plan_left`` (1,), zero on reset."""
         a = self.latent_env.action_spec.shape[-1]
