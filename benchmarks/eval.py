@@ -1,21 +1,20 @@
-"""Protocol evaluation speed: `pcjepa eval`'s wall time on a fixed set of episodes, per process layout.
+"""Protocol evaluation speed: `pcjepa eval`'s wall time on a fixed set of episodes, per layout.
 
 The shipped Two-Room Point-LeWM and Vox-WM on the same start–goal pairs (a small Two-Room
-collection made here, or ``--data``), each evaluated three ways in one run:
+collection made here, or ``--data``), each evaluated several ways in one run:
 
-- one process on torch's default threads (every core);
-- ``--workers`` processes on torch's default threads each, as evaluation ran before workers were
-  given their share of the cores (``workers`` × cores threads on the machine);
-- ``--workers`` processes on ``cores // workers`` threads each, what ``evaluate`` does today.
+- ``--workers`` processes on ``cores // workers`` threads each, one episode at a time: the
+  baseline (``evaluate(batch=1)``);
+- the same processes each playing ``B`` episodes in lockstep with their CEM solves in one planner
+  call, for each ``B`` of ``--batches`` (``evaluate(batch=B)``);
+- one process on every core, playing the largest ``B`` in lockstep.
 
 Each row reports the wall time (pool start-up and model loading included, as a user meets them),
-the ratio against the earlier layout, and whether every episode's outcome equals the
-one-process run's. Every episode is seeded by its own number, so outcomes may differ only where a
-different thread count sums a matrix product in another order.
+the ratio against the baseline, and whether every episode's outcome equals the baseline's. Every
+episode is seeded by its own number and, in a batch, draws from its own generator, so outcomes may
+differ only where a batched or multi-threaded matrix product sums in another order.
 
-    python benchmarks/eval.py [--seeds 1,25] [--episodes 3] [--workers 2] [--data FOLDER]
-"""
-
+    python benchmarks/eval.py [--seeds 1,25] [--episodes 10] [--workers 2] [--batches 4,8] [--data FOLDER]
 from __future__ import annotations
 
 import argparse
@@ -38,21 +37,24 @@ def _outcomes(out: Path) -> dict[int, bool]:
     return {e["episode"]: e["success"] for e in map(json.loads, lines)}
 
 
-def _timed(data, cfg, ckpt, out: Path, workers: int, threads: int | None) -> tuple[float, dict, dict]:
+def _timed(data, cfg, ckpt, out: Path, workers: int, threads: int | None, batch: int) -> tuple[float, dict, dict]:
     t = time.perf_counter()
-    summary = evaluate(data, cfg, ckpt=ckpt, out=out, workers=workers, progress=False, threads=threads)
+    summary = evaluate(data, cfg, ckpt=ckpt, out=out, workers=workers, progress=False, threads=threads, batch=batch)
     return time.perf_counter() - t, summary, _outcomes(out)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1,25")
-    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--batches", default="4,8", help="comma-separated episodes per planner call to time")
     ap.add_argument("--data", default=None, help="a Two-Room dataset (None: 20 episodes collected here)")
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     args = ap.parse_args()
     cores = usable_cores()
+    share = max(1, cores // args.workers)
+    batches = [int(b) for b in args.batches.split(",")]
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -60,20 +62,20 @@ def main() -> None:
         if data is None:
             data = tmp / "tworoom"
             collect("tworoom", 20, data, seed=0, workers=min(2, cores), progress=False)
-        layouts = [("1 process, default threads", 1, None),
-                   (f"{args.workers} processes, default threads each (earlier)", args.workers, cores),
-                   (f"{args.workers} processes, {max(1, cores // args.workers)} thread(s) each (today)",
-                    args.workers, max(1, cores // args.workers))]
+        procs = f"{args.workers} processes x {share} thread(s)"
+        layouts = [(f"{procs}, batch 1 (baseline)", args.workers, share, 1),
+                   *[(f"{procs}, batch {b}", args.workers, share, b) for b in batches],
+                   (f"1 process x {cores} threads, batch {max(batches)}", 1, None, max(batches))]
         print(f"{cores} usable cores; {len(cfg.seeds)} seeds x {cfg.episodes} episodes, the protocol's CEM")
-        print("| model | layout | wall s | × earlier | success % | episodes equal to 1 process |")
+        print("| model | layout | wall s | x baseline | success % | episodes equal to the baseline |")
         print("|---|---|---|---|---|---|")
         for name in args.models:
-            rows = [(label, *_timed(data, cfg, MODELS[name], tmp / f"{name}-{i}", w, th))
-                    for i, (label, w, th) in enumerate(layouts)]
-            reference, earlier = rows[0][3], rows[1][1]
+            rows = [(label, *_timed(data, cfg, MODELS[name], tmp / f"{name}-{i}", w, th, b))
+                    for i, (label, w, th, b) in enumerate(layouts)]
+            base_seconds, reference = rows[0][1], rows[0][3]
             for label, seconds, summary, outcomes in rows:
                 same = sum(outcomes[k] == reference[k] for k in reference)
-                print(f"| {name} | {label} | {seconds:.1f} | {earlier / seconds:.2f}x | {summary['mean']:.1f} "
+                print(f"| {name} | {label} | {seconds:.1f} | {base_seconds / seconds:.2f}x | {summary['mean']:.1f} "
                       f"| {same}/{len(reference)} |", flush=True)
 
 

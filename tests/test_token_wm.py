@@ -123,6 +123,22 @@ def test_a_frozen_backbone_model_trains_only_its_predictor():
     assert wm.head.weight.grad is not None
 
 
+def test_the_random_feature_backbone_loads_by_name_and_tokenises_scans():
+    from torchrl_pcjepa.models.backbones import RandomPointFeatures
+
+    net = load_backbone("torchrl_pcjepa.models.backbones:random_features")
+    assert isinstance(net, RandomPointFeatures) and not list(net.parameters()) and not net.training
+    register_backbone("torchrl_pcjepa.models.backbones:random_features", lambda: net)
+    cfg = token_preset("cpu", "tworoom", "frozen-wm", backbone="torchrl_pcjepa.models.backbones:random_features",
+                       backbone_features=64)
+    wm = TokenWorldModel(fit_canonical_frame(cfg, SCANS))
+    z = wm.encode(SCANS)
+    assert z.shape == (4, cfg.tokens.cells * 192) and torch.isfinite(z).all() and z.abs().sum() > 0
+    assert torch.equal(z, TokenWorldModel(fit_canonical_frame(cfg, SCANS)).encode(SCANS))
+    with pytest.raises(ValueError, match="even number"):
+        RandomPointFeatures(7)
+
+
 @pytest.fixture(scope="module")
 def tworoom_ds(tmp_path_factory):
     return collect("tworoom", 8, tmp_path_factory.mktemp("d") / "tworoom", workers=1, max_steps=40,
