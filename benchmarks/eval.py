@@ -14,7 +14,13 @@ the ratio against the baseline, and whether every episode's outcome equals the b
 episode is seeded by its own number and, in a batch, draws from its own generator, so outcomes may
 differ only where a batched or multi-threaded matrix product sums in another order.
 
+A second table times what batching changes, one CEM iteration's candidate costs
+(``plan_cost`` of 300 candidates × 5 blocks from a one-latent history) per environment at batches
+of 1 to 8, on one thread and on every core: the median over ``--repeats`` calls, against batch 1.
+
     python benchmarks/eval.py [--seeds 1,25] [--episodes 10] [--workers 2] [--batches 4,8] [--data FOLDER]
+"""
+
 from __future__ import annotations
 
 import argparse
@@ -23,8 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
+
+from timing import median_seconds
 from torchrl_pcjepa.data.collect import collect
 from torchrl_pcjepa.evaluate import EvalConfig, evaluate, parse_seeds
+from torchrl_pcjepa.models import load_world_model
 from torchrl_pcjepa.workers import usable_cores
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,6 +53,26 @@ def _timed(data, cfg, ckpt, out: Path, workers: int, threads: int | None, batch:
     return time.perf_counter() - t, summary, _outcomes(out)
 
 
+def _plan_cost_rows(name: str, ckpt: Path, cores: int, repeats: int) -> None:
+    model = load_world_model(ckpt).model.eval()
+    a = model.cfg.predictor.action_dim
+    before = torch.get_num_threads()
+    for threads in sorted({1, cores}):
+        torch.set_num_threads(threads)
+        base = None
+        for b in (1, 2, 4, 8):
+            g = torch.Generator().manual_seed(0)
+            args = (torch.randn(b, model.context, model.latent_dim, generator=g),
+                    torch.randn(b, model.context, a, generator=g), torch.ones(b, 1, dtype=torch.long),
+                    torch.randn(b, 300, 5, a, generator=g), torch.randn(b, model.latent_dim, generator=g))
+            with torch.no_grad():
+                model.plan_cost(*args)  # warm-up
+                per_env = median_seconds(lambda: model.plan_cost(*args), repeats) / b
+            base = base or per_env
+            print(f"| {name} | {threads} | {b} | {1000 * per_env:.1f} | {base / per_env:.2f}x |", flush=True)
+    torch.set_num_threads(before)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1,25")
@@ -51,6 +81,7 @@ def main() -> None:
     ap.add_argument("--batches", default="4,8", help="comma-separated episodes per planner call to time")
     ap.add_argument("--data", default=None, help="a Two-Room dataset (None: 20 episodes collected here)")
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--repeats", type=int, default=5, help="calls per plan-cost median")
     args = ap.parse_args()
     cores = usable_cores()
     share = max(1, cores // args.workers)
@@ -77,6 +108,10 @@ def main() -> None:
                 same = sum(outcomes[k] == reference[k] for k in reference)
                 print(f"| {name} | {label} | {seconds:.1f} | {base_seconds / seconds:.2f}x | {summary['mean']:.1f} "
                       f"| {same}/{len(reference)} |", flush=True)
+    print("\n| model | threads | batch | ms per environment, one CEM iteration | x batch 1 |")
+    print("|---|---|---|---|---|")
+    for name in args.models:
+        _plan_cost_rows(name, MODELS[name], cores, args.repeats)
 
 
 if __name__ == "__main__":
