@@ -2,6 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from envs import make_scene
@@ -92,6 +93,34 @@ def test_attention_draws_the_rollout_beside_the_view(tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 50_000
     assert main(["attention", "--ckpt", str(ckpt), "--env", "reacher", "--out", str(out)]) == 2
     assert "trained on scene 'tworoom', the env is 'reacher'" in capsys.readouterr().err
+
+
+def test_attention_averages_its_shares_over_start_states(tmp_path, capsys):
+    import json
+
+    import torch
+    from conftest import tiny_config
+
+    from torchrl_pcjepa.analysis.attention import attention_figure
+    from torchrl_pcjepa.models import PointJEPA, save_world_model
+
+    torch.manual_seed(0)
+    ckpt = save_world_model(tmp_path / "model", PointJEPA(tiny_config("tworoom")), [0.0, 0.0], [1.0, 1.0])
+    one = attention_figure(ckpt, tmp_path / "one.png", seed=4)
+    assert not (tmp_path / "one.json").exists()
+    assert main(["attention", "--ckpt", str(ckpt), "--out", str(tmp_path / "many.png"), "--seed", "4",
+                 "--starts", "3"]) == 0
+    assert "means over 3 start states" in capsys.readouterr().out
+    s = json.loads((tmp_path / "many.json").read_text())
+    assert [r["seed"] for r in s["per_start"]] == [4, 5, 6]
+    # the first start is the one a single scan with that seed reads; the others are other states
+    assert s["per_start"][0]["moving_attention"] == pytest.approx(one["moving_attention"])
+    assert len({tuple(r["state"]) for r in s["per_start"]}) == 3
+    assert s["moving_attention"] == pytest.approx(np.mean([r["moving_attention"] for r in s["per_start"]]))
+    assert s["versions"]["torch"] == torch.__version__ and s["weights_sha256"]
+    with pytest.raises(SystemExit) as exit_:
+        main(["attention", "--ckpt", str(ckpt), "--starts", "0"])
+    assert exit_.value.code == 2 and "--starts" in capsys.readouterr().err
 
 
 def test_bad_counts_are_refused_before_anything_is_created(tmp_path, capsys):

@@ -199,10 +199,13 @@ def _cmd_probe(args) -> None:
 def _cmd_attention(args) -> None:
     from torchrl_pcjepa.analysis.attention import attention_figure
 
-    s = attention_figure(args.ckpt, args.out, env=args.env, seed=args.seed, trust=args.trust_card)
+    s = attention_figure(args.ckpt, args.out, env=args.env, seed=args.seed, trust=args.trust_card,
+                         starts=args.starts)
+    over = f" (means over {s['starts']} start states)" if s["starts"] > 1 else ""
+    wrote = f"{args.out} and {Path(args.out).with_suffix('.json')}" if s["starts"] > 1 else args.out
     print(f"{s['scene']}: {100 * s['moving_attention']:.1f} % of the CLS attention lies on the moving "
           f"entities ({100 * s['moving_returns']:.1f} % of the returns; the tokens' balls hold "
-          f"{100 * s['covered_returns']:.0f} % of the returns); wrote {args.out}")
+          f"{100 * s['covered_returns']:.0f} % of the returns){over}; wrote {wrote}")
 
 
 def _cmd_compare(args) -> None:
@@ -516,6 +519,9 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--env", default=None, help="scene to scan (default: the checkpoint's)")
     at.add_argument("--out", default="attn.png", help="PNG to write")
     at.add_argument("--seed", type=NATURAL, default=0, help="env seed: which start state is scanned")
+    at.add_argument("--starts", type=COUNT, default=1,
+                    help="start states (env seeds SEED, SEED+1, ...) whose shares are averaged and written "
+                         "to OUT's .json; the picture shows the first")
     _trust_flag(at)
     at.set_defaults(func=_cmd_attention)
 

@@ -188,17 +188,11 @@ def save_attention_png(path, attention: np.ndarray, cloud: np.ndarray, sensor, r
     plt.close(fig)
 
 
-def attention_figure(ckpt, out, env: str | None = None, seed: int = 0, trust: bool = False) -> dict:
-    """Reset ``env`` (default: the checkpoint's scene) with ``seed``, map the model's CLS attention
-    rollout onto the scan and write the picture to ``out``; returns the share on moving entities.
-    Only a point model has a CLS token: a token model's card is refused. ``trust`` goes to
-    :func:`~torchrl_pcjepa.models.load_world_model`."""
-    from torchrl_pcjepa.env import make_env
+def _load_point_model(ckpt, trust: bool):
     from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model
     from torchrl_pcjepa.models.checkpoint import _paths
-    from torchrl_pcjepa.models.token_wm import TOKEN_KINDS
     from torchrl_pcjepa.models.cards import read_card
-    from torchrl_pcjepa.render import TITLES
+    from torchrl_pcjepa.models.token_wm import TOKEN_KINDS
 
     kind = read_card(_paths(ckpt)[1], CheckpointError, "world-model").get("model")
     if kind in TOKEN_KINDS:  # refused before loading: a frozen-wm card would need its backbone
@@ -207,20 +201,75 @@ def attention_figure(ckpt, out, env: str | None = None, seed: int = 0, trust: bo
     wm = load_world_model(ckpt, trust=trust)
     if not isinstance(wm.model, PointJEPA):
         raise ValueError(f"{ckpt} is not a point model: the attention rollout reads a point encoder's CLS attention")
-    e = make_env(env or wm.scene, seed=seed)
-    wm.check_env(e)
+    return wm
+
+
+def _scan_attention(wm, e) -> dict:
+    """Reset ``e``, scan its start state and map the model's CLS attention onto the scan."""
     e.reset()
     state = e.scene.get_state()
     hit = e.sensor.cast(e.scene.pose(state))
     cloud = e.sensor.to_points(hit.dist)
     moving = (hit.geom >= 0) & e.sensor.moving[np.maximum(hit.geom, 0)]
-    m = cls_attention_map(wm.model, torch.from_numpy(cloud))
-    att = m["points"][0]
-    title = (f"{MODEL_TITLES.get(wm.card['model'], wm.card['model'])} on "
-             f"{TITLES.get(e.scene.name, e.scene.name)}: CLS attention rollout ({Path(ckpt).name}, "
-             f"env seed {seed})")
-    ground = np.isin(hit.geom, e.scene.ground_geoms)
-    save_attention_png(out, att, cloud, e.sensor, e.scene.render(state), moving, ground, title)
+    att = cls_attention_map(wm.model, torch.from_numpy(cloud))["points"][0]
     valid = hit.dist >= 0
-    return {"scene": e.scene.name, "moving_attention": float(att[moving].sum()),
-            "moving_returns": float(moving[valid].mean()), "covered_returns": float((att > 0)[valid].mean())}
+    return {"state": state, "cloud": cloud, "moving": moving, "attention": att,
+            "ground": np.isin(hit.geom, e.scene.ground_geoms),
+            "moving_attention": float(att[moving].sum()), "moving_returns": float(moving[valid].mean()),
+            "covered_returns": float((att > 0)[valid].mean())}
+
+
+_SHARES = ("moving_attention", "moving_returns", "covered_returns")
+
+
+def attention_figure(ckpt, out, env: str | None = None, seed: int = 0, trust: bool = False,
+                     starts: int = 1) -> dict:
+    """Map the model's CLS attention rollout onto start scans of ``env`` (default: the checkpoint's
+    scene) and draw the first to ``out``; returns the shares on moving entities.
+
+    The start states are the resets with env seeds ``seed`` .. ``seed + starts - 1``. The returned
+    ``moving_attention`` (the attention's share on the moving entities), ``moving_returns`` (their
+    share of the returns) and ``covered_returns`` (the share of returns in some token's ball) are
+    means over the starts; ``per_start`` lists each start's, with its seed and simulator state. With ``starts > 1`` the summary is also
+    written beside the picture (``out`` with a ``.json`` suffix, with the card's hashes and the
+    package versions). Only a point model has a CLS token: a token model's card is refused.
+    ``trust`` goes to :func:`~torchrl_pcjepa.models.load_world_model`.
+
+    Examples:
+        >>> s = attention_figure("checkpoints/tworoom-point-lewm-cpu.json", "attn.png", starts=20)  # doctest: +SKIP
+        >>> s["moving_attention"] > s["moving_returns"]  # doctest: +SKIP
+        True
+    """
+    import json
+
+    from torchrl_pcjepa.atomic import atomic_write
+    from torchrl_pcjepa.env import make_env
+    from torchrl_pcjepa.render import TITLES
+    from torchrl_pcjepa.versions import package_versions
+
+    if starts < 1:
+        raise ValueError(f"starts is the number of start states to scan, at least 1, got {starts}")
+    wm = _load_point_model(ckpt, trust)
+    e = make_env(env or wm.scene, seed=seed)
+    wm.check_env(e)
+    per_start = []
+    for k in range(starts):
+        if k:
+            e.set_seed(seed + k)
+        m = _scan_attention(wm, e)
+        if not k:
+            title = (f"{MODEL_TITLES.get(wm.card['model'], wm.card['model'])} on "
+                     f"{TITLES.get(e.scene.name, e.scene.name)}: CLS attention rollout ({Path(ckpt).name}, "
+                     f"env seed {seed})")
+            save_attention_png(out, m["attention"], m["cloud"], e.sensor, e.scene.render(m["state"]),
+                               m["moving"], m["ground"], title)
+        per_start.append({"seed": seed + k, "state": m["state"].tolist(), **{key: m[key] for key in _SHARES}})
+    summary = {"scene": e.scene.name, "checkpoint": str(ckpt), "model": wm.card["model"],
+               **{key: float(np.mean([r[key] for r in per_start])) for key in _SHARES},
+               "starts": starts, "per_start": per_start}
+    if starts > 1:
+        summary.update(weights_sha256=wm.card.get("weights_sha256"), card_sha256=wm.card.get("card_sha256"),
+                       versions=package_versions())
+        atomic_write(Path(out).with_suffix(".json"),
+                     lambda tmp: tmp.write_text(json.dumps(summary, indent=1) + "\n"))
+    return summary
