@@ -343,7 +343,10 @@ def test_degrade_sweeps_the_conditions_on_the_same_lists(reacher_data, reacher_c
              for c in conditions}
     assert len(tasks) == 1
     assert (tmp_path / "d" / "degrade.png").read_bytes()[:4] == b"\x89PNG"
-    assert "| dropout 50 %, observation + goal |" in (tmp_path / "d" / "degrade.md").read_text()
+    table = (tmp_path / "d" / "degrade.md").read_text()
+    assert "| dropout 50 %, observation + goal |" in table
+    # the paper's Table 3 cell for this scene, model and condition stands beside ours
+    assert rows[1]["paper"] == 92.3 and table.rstrip().endswith("| 92.3 % |") and "clean 80.4 %" in table
     assert main(["eval", "--ckpt", str(reacher_ckpt), "--data", str(reacher_data), "--seeds", "0,1",
                  "--episodes", "1", "--dropout", "0.5", "--scope", "both", "--out", str(tmp_path / "e")]) == 0
     again = json.loads((tmp_path / "e" / "results.json").read_text())

@@ -18,7 +18,7 @@ import numpy as np
 from torchrl_pcjepa.analysis.stats import paired_comparison
 from torchrl_pcjepa.evaluate import EvalConfig, evaluate
 
-__all__ = ["CONDITIONS", "Condition", "degrade", "format_degrade_table"]
+__all__ = ["CONDITIONS", "PAPER_TABLE3", "Condition", "degrade", "format_degrade_table", "paper_share"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,41 @@ CONDITIONS = [Condition("clean"), *[
                                  ("dropout 25 %", 0.0, 0.25), ("dropout 50 %", 0.0, 0.5))]]
 
 
+# Paper Table 3: the clean success % and, per (perturbation, scope), the success as a % of it.
+_KINDS = ("noise 0.25 %", "noise 0.5 %", "dropout 25 %", "dropout 50 %")
+
+
+def _paper(clean: float, obs: tuple, both: tuple) -> dict:
+    return {"clean": clean, **{(k, "obs"): v for k, v in zip(_KINDS, obs)},
+            **{(k, "both"): v for k, v in zip(_KINDS, both)}}
+
+
+PAPER_TABLE3 = {
+    ("tworoom", "point-lewm"): _paper(87.0, (80.2, 52.2, 99.8, 98.9), (61.6, 37.9, 96.1, 92.2)),
+    ("tworoom", "point-delta-jepa"): _paper(100.0, (42.8, 36.0, 72.2, 64.0), (31.0, 35.8, 60.4, 50.2)),
+    ("reacher", "point-lewm"): _paper(80.4, (96.3, 90.8, 97.5, 94.8), (91.8, 87.6, 94.8, 92.3)),
+    ("reacher", "point-delta-jepa"): _paper(77.6, (89.4, 62.2, 90.7, 87.3), (84.7, 58.0, 89.1, 75.9)),
+    ("pusht", "point-lewm"): _paper(83.6, (1.9, 1.2, 90.7, 49.0), (3.6, 4.5, 88.6, 27.4)),
+    ("pusht", "point-delta-jepa"): _paper(70.8, (3.7, 4.0, 94.6, 52.8), (4.0, 2.5, 87.0, 35.3)),
+    ("cube", "point-lewm"): _paper(66.0, (103.0, 97.6, 101.5, 99.4), (97.0, 89.7, 99.1, 101.5)),
+    ("cube", "point-delta-jepa"): _paper(83.4, (99.8, 98.3, 99.3, 100.7), (93.5, 77.2, 98.8, 99.5)),
+}
+
+
+def paper_share(scene: str, model: str | None, kind: str, scope: str) -> float | None:
+    """The paper's Table 3 cell: success under ``kind`` on ``scope`` as a % of the clean success
+    (``kind="clean"``: the clean success %), or None where the paper has none.
+
+    Examples:
+        >>> paper_share("tworoom", "point-lewm", "noise 0.25 %", "obs"), paper_share("tworoom", "vox-wm", "clean", "-")
+        (80.2, None)
+    """
+    cells = PAPER_TABLE3.get((scene, model))
+    if cells is None:
+        return None
+    return cells["clean"] if kind == "clean" else cells.get((kind, scope))
+
+
 def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, progress: bool = True,
             conditions=CONDITIONS, trust: bool = False, batch: int = 1) -> list[dict]:
     """Evaluate ``ckpt`` under every condition; write ``degrade.csv``, ``degrade.md`` and
@@ -72,6 +107,11 @@ def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, pr
         runs.append(evaluate(data, replace(cfg, noise=cond.noise, dropout=cond.dropout, scope=cond.scope),
                              ckpt=ckpt, out=out / cond.slug, workers=workers, progress=progress, trust=trust,
                              batch=batch))
+    from torchrl_pcjepa.models import CheckpointError
+    from torchrl_pcjepa.models.cards import read_card
+    from torchrl_pcjepa.models.checkpoint import _paths
+
+    model = read_card(_paths(ckpt)[1], CheckpointError, "world-model").get("model")
     clean = runs[0]
     rows = []
     for cond, run in zip(conditions, runs):
@@ -79,12 +119,13 @@ def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, pr
                "scope": "-" if cond.kind == "clean" else cond.scope,
                "mean": run["mean"], "sd": run["sd"], "per_seed": run["per_seed"],
                "relative_percent": 100 * run["mean"] / clean["mean"] if clean["mean"] > 0 else float("nan"),
-               "diff": None, "p_ttest": None}
+               "diff": None, "p_ttest": None,
+               "paper": paper_share(clean["scene"], model, cond.kind, "-" if cond.kind == "clean" else cond.scope)}
         if cond.kind != "clean" and len(run["per_seed"]) > 1:
             r = paired_comparison(run["per_seed"], clean["per_seed"])
             row.update(diff=r.diff, p_ttest=r.p_ttest)
         rows.append(row)
-    summary = {"scene": clean["scene"], "checkpoint": str(ckpt), "seeds": clean["seeds"],
+    summary = {"scene": clean["scene"], "checkpoint": str(ckpt), "model": model, "seeds": clean["seeds"],
                "episodes": cfg.episodes, "rows": rows}
     _write(out, summary)
     return rows
@@ -94,15 +135,25 @@ def format_degrade_table(summary: dict) -> str:
     """The sweep as a Markdown table like the paper's Table 3."""
     lines = [f"{summary['scene']}: {Path(summary['checkpoint']).name}, {len(summary['seeds'])} seeds × "
              f"{summary['episodes']} episodes on the same start-goal lists", "",
-             "| condition | success % | share of clean | Δ vs clean (paired p) |", "|---|---|---|---|"]
+             "| condition | success % | share of clean | Δ vs clean (paired p) | paper: share of clean |",
+             "|---|---|---|---|---|"]
     for r in summary["rows"]:
         if r["diff"] is None:
             vs = ""
         elif np.isnan(r["p_ttest"]):
             vs = f"{r['diff']:+.1f} (the same on every seed)"
         else:
-            vs = f"{r['diff']:+.1f} (p = {r['p_ttest']:.3f})"
-        lines.append(f"| {r['condition']} | {r['mean']:.1f} ± {r['sd']:.1f} | {r['relative_percent']:.0f} % | {vs} |")
+            p = "p < 0.001" if r["p_ttest"] < 0.001 else f"p = {r['p_ttest']:.3f}"
+            vs = f"{r['diff']:+.1f} ({p})"
+        paper = r.get("paper")
+        if paper is None:
+            paper = "—"
+        elif r["kind"] == "clean":
+            paper = f"clean {paper:.1f} %"
+        else:
+            paper = f"{paper:.1f} %"
+        lines.append(f"| {r['condition']} | {r['mean']:.1f} ± {r['sd']:.1f} | {r['relative_percent']:.0f} % | {vs} "
+                     f"| {paper} |")
     return "\n".join(lines)
 
 
@@ -118,29 +169,45 @@ def _write(out: Path, summary: dict) -> None:
     with open(out / "degrade.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["condition", "noise", "dropout", "scope", "success_mean", "success_sd",
-                    "relative_to_clean_percent", "diff_vs_clean", "p_ttest_vs_clean"])
+                    "relative_to_clean_percent", "diff_vs_clean", "p_ttest_vs_clean", "paper_percent"])
         for r in summary["rows"]:
             w.writerow([r["condition"], r["noise"], r["dropout"], r["scope"], f"{r['mean']:.2f}", f"{r['sd']:.2f}",
                         f"{r['relative_percent']:.1f}", "" if r["diff"] is None else f"{r['diff']:.2f}",
-                        "" if r["p_ttest"] is None else f"{r['p_ttest']:.4f}"])
+                        "" if r["p_ttest"] is None else f"{r['p_ttest']:.4f}",
+                        "" if r.get("paper") is None else r["paper"]])
+    from torchrl_pcjepa.analysis import MODEL_TITLES
+    from torchrl_pcjepa.render import TITLES
+
     rows = summary["rows"]
     clean, rest = rows[0], rows[1:]
     labels = list(dict.fromkeys(r["kind"] for r in rest))
-    fig, ax = plt.subplots(figsize=(7, 3.6))
+    fig, ax = plt.subplots(figsize=(7.5, 3.9))
     x = np.arange(len(labels))
+    scale = 100 / clean["mean"] if clean["mean"] > 0 else np.nan
+    shown_paper = False
     for i, (scope, colour, where) in enumerate((("obs", "tab:blue", "observation only"),
                                                 ("both", "tab:orange", "observation + goal"))):
         cells = [next((r for r in rest if r["scope"] == scope and r["kind"] == kind), None) for kind in labels]
-        means = [np.nan if c is None else c["mean"] for c in cells]
-        sds = [0 if c is None else c["sd"] for c in cells]
-        ax.bar(x + (i - 0.5) * 0.38, means, 0.38, yerr=sds, capsize=3, color=colour, label=where)
-    ax.axhline(clean["mean"], color="k", ls="--", label=f"clean {clean['mean']:.1f} %")
+        shares = [np.nan if c is None else c["relative_percent"] for c in cells]
+        sds = [0 if c is None else c["sd"] * scale for c in cells]
+        at = x + (i - 0.5) * 0.38
+        ax.bar(at, shares, 0.38, yerr=sds, capsize=3, color=colour, label=f"ours, {where}")
+        paper = [np.nan if c is None or c.get("paper") is None else c["paper"] for c in cells]
+        if not np.isnan(paper).all():
+            ax.scatter(at, paper, marker="D", s=28, color="k", zorder=3,
+                       label=None if shown_paper else "paper's Table 3")
+            shown_paper = True
+    ax.axhline(100, color="k", ls="--", lw=1, label="clean (100 %)")
     ax.set_xticks(x, labels)
-    ax.set_ylim(0, 100)
-    ax.set_ylabel("success % (mean ± sd over seeds)")
-    ax.set_title(f"{summary['scene']}: planning success under sensor degradation "
-                 f"({len(summary['seeds'])} seeds × {summary['episodes']} episodes)", fontsize=9)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.set_ylim(0, max(110, np.nanmax([r["relative_percent"] for r in rest] + [100]) + 15))
+    ax.set_ylabel("success as % of clean success\n(bars: mean ± sd over seeds)")
+    paper_clean = clean.get("paper")
+    model = MODEL_TITLES.get(summary.get("model"), summary.get("model") or "model")
+    ax.set_title(f"{model} on {TITLES.get(summary['scene'], summary['scene'])} under sensor degradation, "
+                 f"{len(summary['seeds'])} seeds × {summary['episodes']} episodes\nclean success: ours "
+                 f"{clean['mean']:.1f} %" + ("" if paper_clean is None else f", paper {paper_clean:.1f} %"),
+                 fontsize=9)
+    ax.legend(fontsize=8, loc="upper right", ncol=2)
     fig.tight_layout()
     fig.savefig(out / "degrade.png", dpi=110)
     plt.close(fig)
