@@ -14,7 +14,8 @@ encodes them. Printed per card and degradation, medians over the pairs:
   distance.
 - ``rank kept``: for each goal, the share of the other pairs' clean starts that lie farther from
   it than its own degraded start: whether the degraded latent still says where the start is,
-  relative to the goals (1: as near as ever; 0.5: no nearer than a random start).
+  relative to the goals (0.5: no nearer than a random start). The ``none`` row is the clean
+  start's own share, the most a degradation can keep.
 
 A model whose planning falls under a degradation should show a large shift; two models compare on
 the same pairs and the same perturbation draws.
@@ -48,7 +49,7 @@ def main() -> None:
     directions = ds.directions()
     start = ranges_to_cloud(ds.frames["ranges"][rows], directions)
     goal = ranges_to_cloud(ds.frames["ranges"][rows + args.offset], directions)
-    degraded = {}
+    degraded = {"none": start}  # the clean start: the rank its own latent keeps, the others' baseline
     for cond in CONDITIONS[1:]:
         if cond.scope != "obs":
             continue
