@@ -207,7 +207,8 @@ def _write(out: Path, summary: dict) -> None:
                  f"{len(summary['seeds'])} seeds × {summary['episodes']} episodes\nclean success: ours "
                  f"{clean['mean']:.1f} %" + ("" if paper_clean is None else f", paper {paper_clean:.1f} %"),
                  fontsize=9)
-    ax.legend(fontsize=8, loc="upper right", ncol=2)
+    # below the axes: inside, it would hide the paper's markers near 100 %
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=4, frameon=False)
     fig.tight_layout()
     fig.savefig(out / "degrade.png", dpi=110)
     plt.close(fig)
