@@ -1,10 +1,11 @@
 """The target-to-latent table of docs/goals.md (the paper's Table 4) from ``pcjepa eval`` outputs.
 
-    python scripts/goal_table.py --scene cube --eval-dir work/eval --reference work/eval/cube-goal-cloud-3x10 \
-        --random work/eval/cube-random-3x10 --out docs/goal_table_cube.md
+    python scripts/goal_table.py --scene cube --eval-dir work/eval --reference work/eval/cube-point-lewm-goal-cloud-3x10 \
+        --random work/eval/cube-random-3x10 --out docs/goal_table_cube.md [--model point-delta-jepa]
 
-Reads the four evaluations ``scripts/target_heads.sh`` writes (``SCENE-target-{mlp,mlp-z,shortcut,
-shortcut-z}`` under ``--eval-dir``), checks that each ran on the reference's start-goal lists, and
+Reads the four evaluations ``scripts/target_heads.sh`` writes (``SCENE-MODEL-target-{mlp,mlp-z,
+shortcut,shortcut-z}`` under ``--eval-dir``; ``SCENE-target-*``, as earlier runs named them, where
+those are absent), checks that each ran on the reference's start-goal lists, and
 writes one row per head with its paired difference to goal-cloud planning, then the reference and
 Random.
 """
@@ -17,19 +18,29 @@ from pathlib import Path
 from torchrl_pcjepa.analysis.stats import check_same_lists, load_eval, paired_comparison, paired_rates
 
 HEADS = (("MLP", False, "mlp"), ("Shortcut", False, "shortcut"), ("MLP", True, "mlp-z"), ("Shortcut", True, "shortcut-z"))
-# Paper Table 4, Point-LeWM columns (success %): MLP / shortcut without z_t, then with z_t, then the goal cloud.
-PAPER = {"pusht": (85.0, 83.2, 83.8, 84.8, 84.8), "cube": (65.2, 61.6, 66.0, 68.8, 65.4),
-         "tworoom": (87.4, 87.6, 88.4, 88.6, 87.2)}
+# Paper Table 4 (success %): MLP / shortcut without z_t, then with z_t, then the goal cloud.
+PAPER = {("pusht", "point-lewm"): (85.0, 83.2, 83.8, 84.8, 84.8),
+         ("cube", "point-lewm"): (65.2, 61.6, 66.0, 68.8, 65.4),
+         ("tworoom", "point-lewm"): (87.4, 87.6, 88.4, 88.6, 87.2),
+         ("pusht", "point-delta-jepa"): (71.8, 71.4, 70.8, 73.6, 71.2),
+         ("cube", "point-delta-jepa"): (72.0, 78.8, 82.4, 83.2, 84.2),
+         ("tworoom", "point-delta-jepa"): (100.0, 100.0, 100.0, 100.0, 100.0)}
+TITLES = {"point-lewm": "Point-LeWM", "point-delta-jepa": "Point-Delta-JEPA"}
 
 
-def table(scene: str, eval_dir: Path, reference: Path, random: Path) -> str:
+def _head_eval(eval_dir: Path, scene: str, model: str, folder: str) -> Path:
+    named = eval_dir / f"{scene}-{model}-target-{folder}"
+    return named if named.exists() or model != "point-lewm" else eval_dir / f"{scene}-target-{folder}"
+
+
+def table(scene: str, eval_dir: Path, reference: Path, random: Path, model: str = "point-lewm") -> str:
     ref, rnd = load_eval(reference), load_eval(random)
     check_same_lists(ref, rnd)
-    paper = PAPER.get(scene, (None,) * 5)
-    lines = ["| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | paper (Point-LeWM) % |",
+    paper = PAPER.get((scene, model), (None,) * 5)
+    lines = [f"| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | paper ({TITLES[model]}) % |",
              "|---|---|---|---|---|---|"]
     for (name, use_z, folder), theirs in zip(HEADS, paper):
-        run = load_eval(eval_dir / f"{scene}-target-{folder}")
+        run = load_eval(_head_eval(eval_dir, scene, model, folder))
         check_same_lists(run, ref)
         r = paired_comparison(*paired_rates(run, ref))
         p = "—" if r.p_ttest != r.p_ttest else ("< 0.001" if r.p_ttest < 0.001 else f"{r.p_ttest:.3f}")
@@ -47,12 +58,13 @@ def table(scene: str, eval_dir: Path, reference: Path, random: Path) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", required=True)
-    ap.add_argument("--eval-dir", type=Path, required=True, help="folder holding SCENE-target-* evaluations")
+    ap.add_argument("--model", choices=sorted(TITLES), default="point-lewm", help="the world model the heads serve")
+    ap.add_argument("--eval-dir", type=Path, required=True, help="folder holding SCENE-MODEL-target-* evaluations")
     ap.add_argument("--reference", type=Path, required=True, help="goal-cloud evaluation on the same lists")
     ap.add_argument("--random", type=Path, required=True, help="Random's evaluation on the same lists")
     ap.add_argument("--out", type=Path, default=None, help="markdown file to write")
     args = ap.parse_args()
-    text = table(args.scene, args.eval_dir, args.reference, args.random)
+    text = table(args.scene, args.eval_dir, args.reference, args.random, args.model)
     print(text)
     if args.out:
         args.out.write_text(text + "\n")
