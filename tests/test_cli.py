@@ -296,3 +296,23 @@ def test_train_tokens_and_predictor_depth_set_the_point_model(tmp_path, monkeypa
         main([*argv, "--min-height", "-0.1"])
     with pytest.raises(SystemExit, match="--min-height applies to the point models"):
         main([*argv[:2], "vox-wm", *argv[3:], "--min-height", "0.03"])
+
+
+def test_the_target_table_reads_each_world_models_heads_beside_the_papers_columns(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "goal_table", Path(__file__).resolve().parents[1] / "scripts" / "goal_table.py")
+    goal_table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(goal_table)
+    ref = _eval_output(tmp_path / "cloud", [80, 84, 82])
+    rnd = _eval_output(tmp_path / "random", [44, 46, 48])
+    for i, head in enumerate(("mlp", "shortcut", "mlp-z", "shortcut-z")):
+        _eval_output(tmp_path / f"cube-point-delta-jepa-target-{head}", [70 + i, 72 + i, 74 + i])
+        _eval_output(tmp_path / f"cube-target-{head}", [60, 62, 64])  # an earlier Point-LeWM run's name
+    text = goal_table.table("cube", tmp_path, ref, rnd, model="point-delta-jepa")
+    assert "paper (Point-Delta-JEPA) %" in text
+    assert "| MLP | ✗ | 72.0 ± 0.0 | -10.0 [" in text and text.splitlines()[2].endswith("| 72.0 |")
+    assert "| *goal cloud* (reference) | | 82.0 ± 0.0 | | | 84.2 |" in text
+    # a Point-LeWM table falls back to the folders earlier runs wrote
+    assert "| MLP | ✗ | 62.0 ± 0.0 |" in goal_table.table("cube", tmp_path, ref, rnd)
