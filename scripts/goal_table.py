@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from torchrl_pcjepa.analysis import MODEL_TITLES
 from torchrl_pcjepa.analysis.stats import check_same_lists, load_eval, paired_comparison, paired_rates
 
 HEADS = (("MLP", False, "mlp"), ("Shortcut", False, "shortcut"), ("MLP", True, "mlp-z"), ("Shortcut", True, "shortcut-z"))
@@ -25,7 +26,6 @@ PAPER = {("pusht", "point-lewm"): (85.0, 83.2, 83.8, 84.8, 84.8),
          ("pusht", "point-delta-jepa"): (71.8, 71.4, 70.8, 73.6, 71.2),
          ("cube", "point-delta-jepa"): (72.0, 78.8, 82.4, 83.2, 84.2),
          ("tworoom", "point-delta-jepa"): (100.0, 100.0, 100.0, 100.0, 100.0)}
-TITLES = {"point-lewm": "Point-LeWM", "point-delta-jepa": "Point-Delta-JEPA"}
 
 
 def _head_eval(eval_dir: Path, scene: str, model: str, folder: str) -> Path:
@@ -37,7 +37,7 @@ def table(scene: str, eval_dir: Path, reference: Path, random: Path, model: str 
     ref, rnd = load_eval(reference), load_eval(random)
     check_same_lists(ref, rnd)
     paper = PAPER.get((scene, model), (None,) * 5)
-    lines = [f"| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | paper ({TITLES[model]}) % |",
+    lines = [f"| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | paper ({MODEL_TITLES[model]}) % |",
              "|---|---|---|---|---|---|"]
     for (name, use_z, folder), theirs in zip(HEADS, paper):
         run = load_eval(_head_eval(eval_dir, scene, model, folder))
@@ -58,7 +58,7 @@ def table(scene: str, eval_dir: Path, reference: Path, random: Path, model: str 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", required=True)
-    ap.add_argument("--model", choices=sorted(TITLES), default="point-lewm", help="the world model the heads serve")
+    ap.add_argument("--model", choices=sorted(MODEL_TITLES), default="point-lewm", help="the world model the heads serve")
     ap.add_argument("--eval-dir", type=Path, required=True, help="folder holding SCENE-MODEL-target-* evaluations")
     ap.add_argument("--reference", type=Path, required=True, help="goal-cloud evaluation on the same lists")
     ap.add_argument("--random", type=Path, required=True, help="Random's evaluation on the same lists")

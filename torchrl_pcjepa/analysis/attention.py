@@ -189,12 +189,10 @@ def save_attention_png(path, attention: np.ndarray, cloud: np.ndarray, sensor, r
 
 
 def _load_point_model(ckpt, trust: bool):
-    from torchrl_pcjepa.models import CheckpointError, PointJEPA, load_world_model
-    from torchrl_pcjepa.models.checkpoint import _paths
-    from torchrl_pcjepa.models.cards import read_card
+    from torchrl_pcjepa.models import PointJEPA, load_world_model, world_model_kind
     from torchrl_pcjepa.models.token_wm import TOKEN_KINDS
 
-    kind = read_card(_paths(ckpt)[1], CheckpointError, "world-model").get("model")
+    kind = world_model_kind(ckpt)
     if kind in TOKEN_KINDS:  # refused before loading: a frozen-wm card would need its backbone
         raise ValueError(f"{ckpt} is a {kind} model: the attention rollout reads a point encoder's CLS "
                          "attention, and a token model has no encoder to attend")

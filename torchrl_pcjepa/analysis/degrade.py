@@ -41,19 +41,19 @@ class Condition:
         return "clean" if self.kind == "clean" else f"{self.kind}, {where}"
 
 
-CONDITIONS = [Condition("clean"), *[
-    Condition(kind, noise, dropout, scope) for scope in ("obs", "both")
-    for kind, noise, dropout in (("noise 0.25 %", 0.0025, 0.0), ("noise 0.5 %", 0.005, 0.0),
-                                 ("dropout 25 %", 0.0, 0.25), ("dropout 50 %", 0.0, 0.5))]]
+# The paper's perturbations: (name, range noise, dropout)
+_PERTURBATIONS = (("noise 0.25 %", 0.0025, 0.0), ("noise 0.5 %", 0.005, 0.0),
+                  ("dropout 25 %", 0.0, 0.25), ("dropout 50 %", 0.0, 0.5))
+CONDITIONS = [Condition("clean"), *[Condition(kind, noise, dropout, scope) for scope in ("obs", "both")
+                                    for kind, noise, dropout in _PERTURBATIONS]]
 
 
-# Paper Table 3: the clean success % and, per (perturbation, scope), the success as a % of it.
-_KINDS = ("noise 0.25 %", "noise 0.5 %", "dropout 25 %", "dropout 50 %")
-
-
+# Paper Table 3: the clean success % and, per (perturbation, scope), the success as a % of it;
+# obs and both list the cells in _PERTURBATIONS' order.
 def _paper(clean: float, obs: tuple, both: tuple) -> dict:
-    return {"clean": clean, **{(k, "obs"): v for k, v in zip(_KINDS, obs)},
-            **{(k, "both"): v for k, v in zip(_KINDS, both)}}
+    kinds = [kind for kind, _, _ in _PERTURBATIONS]
+    return {"clean": clean, **{(k, "obs"): v for k, v in zip(kinds, obs)},
+            **{(k, "both"): v for k, v in zip(kinds, both)}}
 
 
 PAPER_TABLE3 = {
@@ -107,11 +107,9 @@ def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, pr
         runs.append(evaluate(data, replace(cfg, noise=cond.noise, dropout=cond.dropout, scope=cond.scope),
                              ckpt=ckpt, out=out / cond.slug, workers=workers, progress=progress, trust=trust,
                              batch=batch))
-    from torchrl_pcjepa.models import CheckpointError
-    from torchrl_pcjepa.models.cards import read_card
-    from torchrl_pcjepa.models.checkpoint import _paths
+    from torchrl_pcjepa.models import world_model_kind
 
-    model = read_card(_paths(ckpt)[1], CheckpointError, "world-model").get("model")
+    model = world_model_kind(ckpt)
     clean = runs[0]
     rows = []
     for cond, run in zip(conditions, runs):

@@ -27,7 +27,7 @@ from torchrl_pcjepa.models.token_wm import TOKEN_KINDS, TokenWorldModel, TokenWo
 from torchrl_pcjepa.versions import package_versions
 
 __all__ = ["CheckpointError", "CARD_FORMAT", "save_world_model", "load_world_model", "copy_world_model",
-           "WorldModel", "build_world_model", "config_from_dict"]
+           "WorldModel", "build_world_model", "config_from_dict", "world_model_kind"]
 
 CARD_FORMAT = "torchrl-pcjepa-world-model"
 CARD_VERSION = 1
@@ -64,6 +64,12 @@ def _paths(path) -> tuple[Path, Path]:
     p = Path(path)
     stem = p.with_suffix("") if p.suffix in (".json", ".safetensors") else p
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+
+
+def world_model_kind(path) -> str | None:
+    """The ``model`` a world-model card names (``point-lewm``, ``vox-wm``, ...), read without
+    loading its weights or building its backbone (a missing or unreadable card: CheckpointError)."""
+    return read_card(_paths(path)[1], CheckpointError, "world-model").get("model")
 
 
 def save_world_model(path, model: PointJEPA | TokenWorldModel, action_mean, action_std, **info) -> Path:
