@@ -325,6 +325,18 @@ def test_token_cover_refuses_an_all_miss_scan():
         token_cover(torch.full((1, 10, 3), -1.0), tokens=2, radius=0.1)
 
 
+def test_part_of_the_degrade_sweep_keeps_clean_first_and_refuses_unknown_names(capsys):
+    from torchrl_pcjepa.analysis.degrade import CONDITIONS, select_conditions
+
+    assert [c.slug for c in select_conditions(["dropout50pct-both", "noise0.25pct-obs"])] == [
+        "clean", "noise0.25pct-obs", "dropout50pct-both"]
+    assert select_conditions([c.slug for c in reversed(CONDITIONS)]) == CONDITIONS
+    with pytest.raises(ValueError, match="unknown condition.*noise25pct-obs.*the sweep's are clean"):
+        select_conditions(["noise25pct-obs"])
+    assert main(["degrade", "--ckpt", "x.json", "--data", "d", "--conditions", "noise1pct-obs"]) == 2
+    assert "unknown condition(s) noise1pct-obs" in capsys.readouterr().err
+
+
 @pytest.mark.heavy
 def test_degrade_sweeps_the_conditions_on_the_same_lists(reacher_data, reacher_ckpt, tmp_path, capsys):
     import json

@@ -177,11 +177,13 @@ def _cmd_eval(args) -> None:
 
 
 def _cmd_degrade(args) -> None:
-    from torchrl_pcjepa.analysis.degrade import degrade
+    from torchrl_pcjepa.analysis.degrade import CONDITIONS, degrade, select_conditions
     from torchrl_pcjepa.evaluate import EvalConfig, parse_seeds
 
     cfg = EvalConfig(seeds=parse_seeds(args.seeds), episodes=args.episodes, planner=args.planner)
-    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers, trust=args.trust_card, batch=args.batch)
+    conditions = select_conditions(args.conditions.split(",")) if args.conditions else CONDITIONS
+    degrade(args.ckpt, args.data, args.out, cfg, workers=args.workers, trust=args.trust_card, batch=args.batch,
+            conditions=conditions)
     print((Path(args.out) / "degrade.md").read_text(), end="")
     print(f"wrote degrade.md, degrade.csv and degrade.png to {args.out} (one eval folder per condition)")
 
@@ -496,6 +498,9 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--episodes", type=COUNT, default=50, help="start-goal pairs per seed")
     dg.add_argument("--workers", type=COUNT, default=1, help="processes, each running whole episodes")
     _batch_flag(dg)
+    dg.add_argument("--conditions", default=None,
+                    help="comma-separated condition folders to run (e.g. noise0.25pct-obs,noise0.5pct-obs; "
+                         "clean is always run); the default is all nine")
     dg.add_argument("--out", default="degrade", help="folder for the table, the plot and one eval per condition")
     _trust_flag(dg)
     dg.set_defaults(func=_cmd_degrade)

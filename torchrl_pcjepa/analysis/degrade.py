@@ -18,7 +18,8 @@ import numpy as np
 from torchrl_pcjepa.analysis.stats import paired_comparison
 from torchrl_pcjepa.evaluate import EvalConfig, evaluate
 
-__all__ = ["CONDITIONS", "PAPER_TABLE3", "Condition", "degrade", "format_degrade_table", "paper_share"]
+__all__ = ["CONDITIONS", "PAPER_TABLE3", "Condition", "degrade", "format_degrade_table", "paper_share",
+           "select_conditions"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,22 @@ _PERTURBATIONS = (("noise 0.25 %", 0.0025, 0.0), ("noise 0.5 %", 0.005, 0.0),
                   ("dropout 25 %", 0.0, 0.25), ("dropout 50 %", 0.0, 0.5))
 CONDITIONS = [Condition("clean"), *[Condition(kind, noise, dropout, scope) for scope in ("obs", "both")
                                     for kind, noise, dropout in _PERTURBATIONS]]
+
+
+def select_conditions(slugs) -> list[Condition]:
+    """The conditions whose folder names are ``slugs``, clean first and the rest in the sweep's
+    order, for running part of the sweep (the rest resumes later from the same folder).
+
+    Examples:
+        >>> [c.slug for c in select_conditions(["noise0.5pct-both", "noise0.25pct-obs"])]
+        ['clean', 'noise0.25pct-obs', 'noise0.5pct-both']
+    """
+    known = {c.slug for c in CONDITIONS}
+    unknown = [s for s in slugs if s not in known]
+    if unknown:
+        raise ValueError(f"unknown condition(s) {', '.join(unknown)}; the sweep's are {', '.join(sorted(known))}")
+    # the clean run is always kept: every other condition is reported against it
+    return [c for c in CONDITIONS if c.slug in slugs or c.kind == "clean"]
 
 
 # Paper Table 3: the clean success % and, per (perturbation, scope), the success as a % of it;
