@@ -4,10 +4,11 @@
         --random work/eval/cube-random-3x10 --out docs/goal_table_cube.md [--model point-delta-jepa]
 
 Reads the four evaluations ``scripts/target_heads.sh`` writes (``SCENE-MODEL-target-{mlp,mlp-z,
-shortcut,shortcut-z}`` under ``--eval-dir``; ``SCENE-target-*``, as earlier runs named them, where
-those are absent), checks that each ran on the reference's start-goal lists, and
-writes one row per head with its paired difference to goal-cloud planning, then the reference and
-Random.
+shortcut,shortcut-z}SUFFIX`` under ``--eval-dir``; ``SCENE-target-*``, as earlier runs named them,
+where those are absent), checks that each ran on the reference's start-goal lists, and writes one
+row per head with its paired difference to goal-cloud planning and the TOST p of "matches within
+±10 points" (the paper's reading of its Table 4), then the reference and Random. A head with no
+evaluation yet keeps its row, marked as such, beside the paper's cell.
 """
 
 from __future__ import annotations
@@ -28,28 +29,36 @@ PAPER = {("pusht", "point-lewm"): (85.0, 83.2, 83.8, 84.8, 84.8),
          ("tworoom", "point-delta-jepa"): (100.0, 100.0, 100.0, 100.0, 100.0)}
 
 
-def _head_eval(eval_dir: Path, scene: str, model: str, folder: str) -> Path:
-    named = eval_dir / f"{scene}-{model}-target-{folder}"
-    return named if named.exists() or model != "point-lewm" else eval_dir / f"{scene}-target-{folder}"
+def _head_eval(eval_dir: Path, scene: str, model: str, folder: str, suffix: str = "") -> Path:
+    named = eval_dir / f"{scene}-{model}-target-{folder}{suffix}"
+    return named if named.exists() or model != "point-lewm" else eval_dir / f"{scene}-target-{folder}{suffix}"
 
 
-def table(scene: str, eval_dir: Path, reference: Path, random: Path, model: str = "point-lewm") -> str:
+def _p(p: float) -> str:
+    return "—" if p != p else ("< 0.001" if p < 0.001 else f"{p:.3f}")
+
+
+def table(scene: str, eval_dir: Path, reference: Path, random: Path, model: str = "point-lewm",
+          suffix: str = "") -> str:
     ref, rnd = load_eval(reference), load_eval(random)
     check_same_lists(ref, rnd)
     paper = PAPER.get((scene, model), (None,) * 5)
-    lines = [f"| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | paper ({MODEL_TITLES[model]}) % |",
-             "|---|---|---|---|---|---|"]
+    lines = [f"| target encoder | z_t | success % | Δ vs goal cloud [95 % CI] | paired p | TOST p (±10) "
+             f"| paper ({MODEL_TITLES[model]}) % |", "|---|---|---|---|---|---|---|"]
     for (name, use_z, folder), theirs in zip(HEADS, paper):
-        run = load_eval(_head_eval(eval_dir, scene, model, folder))
+        cell = "" if theirs is None else f"{theirs:.1f}"
+        path = _head_eval(eval_dir, scene, model, folder, suffix)
+        if not (path / "results.json").exists():
+            lines.append(f"| {name} | {'✓' if use_z else '✗'} | not evaluated yet | | | | {cell} |")
+            continue
+        run = load_eval(path)
         check_same_lists(run, ref)
         r = paired_comparison(*paired_rates(run, ref))
-        p = "—" if r.p_ttest != r.p_ttest else ("< 0.001" if r.p_ttest < 0.001 else f"{r.p_ttest:.3f}")
         lines.append(f"| {name} | {'✓' if use_z else '✗'} | {run['mean']:.1f} ± {run['sd']:.1f} | "
-                     f"{r.diff:+.1f} [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}] | {p} | "
-                     f"{'' if theirs is None else f'{theirs:.1f}'} |")
-    lines.append(f"| *goal cloud* (reference) | | {ref['mean']:.1f} ± {ref['sd']:.1f} | | | "
+                     f"{r.diff:+.1f} [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}] | {_p(r.p_ttest)} | {_p(r.p_tost)} | {cell} |")
+    lines.append(f"| *goal cloud* (reference) | | {ref['mean']:.1f} ± {ref['sd']:.1f} | | | | "
                  f"{'' if paper[4] is None else f'{paper[4]:.1f}'} |")
-    lines.append(f"| Random | | {rnd['mean']:.1f} ± {rnd['sd']:.1f} | | | |")
+    lines.append(f"| Random | | {rnd['mean']:.1f} ± {rnd['sd']:.1f} | | | | |")
     lines.append(f"\n{len(ref['seeds'])} seeds × {ref['config']['episodes']} episodes, the same start-goal "
                  f"lists in every row; {ref['solved_at_start_percent']:.1f} % of the pairs start solved.")
     return "\n".join(lines)
@@ -62,9 +71,10 @@ def main() -> None:
     ap.add_argument("--eval-dir", type=Path, required=True, help="folder holding SCENE-MODEL-target-* evaluations")
     ap.add_argument("--reference", type=Path, required=True, help="goal-cloud evaluation on the same lists")
     ap.add_argument("--random", type=Path, required=True, help="Random's evaluation on the same lists")
+    ap.add_argument("--suffix", default="", help="what follows the head's name in its folder (e.g. -10x50)")
     ap.add_argument("--out", type=Path, default=None, help="markdown file to write")
     args = ap.parse_args()
-    text = table(args.scene, args.eval_dir, args.reference, args.random, args.model)
+    text = table(args.scene, args.eval_dir, args.reference, args.random, args.model, args.suffix)
     print(text)
     if args.out:
         args.out.write_text(text + "\n")

@@ -313,6 +313,13 @@ def test_the_target_table_reads_each_world_models_heads_beside_the_papers_column
     text = goal_table.table("cube", tmp_path, ref, rnd, model="point-delta-jepa")
     assert "paper (Point-Delta-JEPA) %" in text
     assert "| MLP | ✗ | 72.0 ± 0.0 | -10.0 [" in text and text.splitlines()[2].endswith("| 72.0 |")
-    assert "| *goal cloud* (reference) | | 82.0 ± 0.0 | | | 84.2 |" in text
+    assert "| *goal cloud* (reference) | | 82.0 ± 0.0 | | | | 84.2 |" in text
+    # 10 points below the goal cloud sits on the margin: TOST cannot say it matches
+    assert "| MLP | ✗ | 72.0 ± 0.0 | -10.0 [-15.0, -5.0] | 0.013 | 0.500 | 72.0 |" in text
     # a Point-LeWM table falls back to the folders earlier runs wrote
     assert "| MLP | ✗ | 62.0 ± 0.0 |" in goal_table.table("cube", tmp_path, ref, rnd)
+    # heads not evaluated yet keep their rows and the paper's cells
+    _eval_output(tmp_path / "tworoom-point-lewm-target-mlp-10x50", [81, 83, 82])
+    partial = goal_table.table("tworoom", tmp_path, ref, rnd, suffix="-10x50").splitlines()
+    assert partial[2].startswith("| MLP | ✗ | 82.0 ± 0.0 | +0.0 [-2.5, +2.5] | 1.000 | 0.002 |") and partial[2].endswith("| 87.4 |")
+    assert partial[3] == "| Shortcut | ✗ | not evaluated yet | | | | 87.6 |"
