@@ -16,6 +16,10 @@ encodes them. Printed per card and degradation, medians over the pairs:
   it than its own degraded start: whether the degraded latent still says where the start is,
   relative to the goals (0.5: no nearer than a random start). The ``none`` row is the clean
   start's own share, the most a degradation can keep.
+- ``goal degraded too``: the squared distance from the degraded start to its goal under the same
+  degradation (an independent draw), over its squared distance to the clean goal: whether a goal
+  scanned by the same degraded sensor lies nearer the degraded start (below 1) or farther (above 1),
+  which is what ``pcjepa degrade``'s observation + goal conditions change for the planner.
 
 A model whose planning falls under a degradation should show a large shift; two models compare on
 the same pairs and the same perturbation draws.
@@ -49,15 +53,16 @@ def main() -> None:
     directions = ds.directions()
     start = ranges_to_cloud(ds.frames["ranges"][rows], directions)
     goal = ranges_to_cloud(ds.frames["ranges"][rows + args.offset], directions)
-    degraded = {"none": start}  # the clean start: the rank its own latent keeps, the others' baseline
+    # the clean start (the rank its own latent keeps, the others' baseline) and goal
+    degraded = {"none": (start, goal)}
     for cond in CONDITIONS[1:]:
         if cond.scope != "obs":
             continue
         t = RangeNoise(cond.noise, seed=args.seed) if cond.noise else ReturnDropout(cond.dropout, seed=args.seed)
-        degraded[cond.kind] = t.perturb(start.clone())
+        degraded[cond.kind] = (t.perturb(start.clone()), t.perturb(goal.clone()))  # the goal: the next draws
     print(f"{len(rows)} start-goal pairs of {args.data}, goal {args.offset} env steps on; medians over the pairs")
-    print("| card | degradation | shift / gap | rank kept |")
-    print("|---|---|---|---|")
+    print("| card | degradation | shift / gap | rank kept | goal degraded too |")
+    print("|---|---|---|---|---|")
     for card in args.cards:
         wm = load_world_model(card)
         if wm.card["scene"] != ds.scene:
@@ -67,7 +72,7 @@ def main() -> None:
             z0, zg = model.encode(start), model.encode(goal)
             gap = (z0 - zg).square().sum(-1)
             others = torch.cdist(z0, zg).square()  # [i, j]: clean start i to goal j
-            for kind, cloud in degraded.items():
+            for kind, (cloud, goal_cloud) in degraded.items():
                 zd = model.encode(cloud)
                 shift = (zd - z0).square().sum(-1)
                 own = (zd - zg).square().sum(-1)  # degraded start i to its own goal i
@@ -75,8 +80,9 @@ def main() -> None:
                 beaten = (others < own[None, :]).float()
                 beaten.fill_diagonal_(0)
                 kept = 1 - beaten.sum(0) / (len(rows) - 1)
+                both = (zd - model.encode(goal_cloud)).square().sum(-1) / own.clamp_min(1e-12)
                 print(f"| {card} | {kind} | {float((shift / gap.clamp_min(1e-12)).median()):.3f} | "
-                      f"{float(kept.median()):.3f} |", flush=True)
+                      f"{float(kept.median()):.3f} | {float(both.median()):.3f} |", flush=True)
 
 
 if __name__ == "__main__":

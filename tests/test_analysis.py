@@ -430,6 +430,22 @@ def test_plan_check_replays_the_data_actions_to_the_goal_it_scores_against(reach
 
 
 @pytest.mark.heavy
+def test_noise_shift_measures_each_degradation_against_the_clean_start_and_goal(reacher_data, reacher_ckpt):
+    """The clean row is the baseline: no shift, and its "goal degraded too" ratio compares the clean
+    goal with itself (1); every degradation row holds a positive shift and a positive ratio."""
+    script = Path(__file__).resolve().parents[1] / "scripts" / "noise_shift.py"
+    run = subprocess.run([sys.executable, str(script), str(reacher_ckpt), "--data", str(reacher_data),
+                          "--pairs", "4", "--offset", "10"], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr
+    rows = {line.split(" | ")[1]: [float(x) for x in line.rstrip(" |").split(" | ")[2:]]
+            for line in run.stdout.splitlines() if line.startswith(f"| {reacher_ckpt}")}
+    assert list(rows) == ["none", "noise 0.25 %", "noise 0.5 %", "dropout 25 %", "dropout 50 %"]
+    assert rows["none"][0] == 0 and rows["none"][2] == 1
+    assert all(shift > 0 and both > 0 for shift, _, both in list(rows.values())[1:])
+
+
+@pytest.mark.heavy
 def test_oracle_plan_searches_in_the_simulator_and_replays_the_data_to_its_goal(reacher_data, reacher_ckpt):
     """With the simulator as its dynamics, a search on the target distance must end nearer the goal
     than the start, and the dataset's own actions must reach the goal by the scene's success rule
