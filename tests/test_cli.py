@@ -45,6 +45,35 @@ def _eval_output(folder, per_seed, seeds=(1, 25, 35), episodes=50, data="/data/c
     return folder
 
 
+def test_compare_of_two_degrade_sweeps_pairs_each_models_share_of_its_own_clean_success(tmp_path, capsys):
+    import json
+
+    from scipy import stats
+
+    sweeps = {"lewm": ([80, 100, 90], [40, 60, 45]), "pdj": ([50, 40, 60], [25, 30, 30])}
+    for name, (clean, noisy) in sweeps.items():
+        (tmp_path / name).mkdir()
+        _eval_output(tmp_path / name / "clean", clean, scene="tworoom")
+        _eval_output(tmp_path / name / "noise0.25pct-obs", noisy, scene="tworoom")
+        model = {"lewm": "point-lewm", "pdj": "point-delta-jepa"}[name]
+        (tmp_path / name / "degrade.json").write_text(json.dumps({"model": model}))
+    _eval_output(tmp_path / "lewm" / "dropout25pct-obs", [80, 90, 85], scene="tworoom")  # not in both: left out
+    assert main(["compare", str(tmp_path / "lewm"), str(tmp_path / "pdj")]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("| noise 0.25 %, observation |"))
+    share_a, share_b = [50.0, 60.0, 50.0], [50.0, 75.0, 50.0]
+    p = stats.ttest_rel(share_a, share_b).pvalue
+    assert row.startswith("| noise 0.25 %, observation | 48.3 | 28.3 | 53.3 | 58.3 | -5.0 [")
+    assert f"| {p:.3f} |" in row and row.endswith("| 80.2 / 42.8 |")  # the paper's Table 3 shares
+    assert "dropout" not in out
+    # a share of a clean success of zero is undefined: refused, naming the folder
+    (tmp_path / "zero").mkdir()
+    _eval_output(tmp_path / "zero" / "clean", [0, 40, 60], scene="tworoom")
+    _eval_output(tmp_path / "zero" / "noise0.25pct-obs", [0, 20, 30], scene="tworoom")
+    assert main(["compare", str(tmp_path / "lewm"), str(tmp_path / "zero")]) == 2
+    assert "no clean success has no share" in capsys.readouterr().err
+
+
 def test_compare_reports_the_paired_tests(tmp_path, capsys):
     from scipy import stats
 

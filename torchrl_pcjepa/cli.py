@@ -214,6 +214,11 @@ def _cmd_compare(args) -> None:
     from torchrl_pcjepa.analysis.stats import (check_same_lists, format_comparison, load_eval,
                                                paired_comparison, paired_rates, save_comparison_png)
 
+    if all((Path(x) / "clean").is_dir() for x in (args.a, args.b)):
+        from torchrl_pcjepa.analysis.degrade import compare_sweeps
+
+        print(compare_sweeps(args.a, args.b, margin=args.margin))
+        return
     a, b = load_eval(args.a), load_eval(args.b)
     check_same_lists(a, b)
     if None in (a["data"], b["data"]):
@@ -531,7 +536,8 @@ def build_parser() -> argparse.ArgumentParser:
     at.set_defaults(func=_cmd_attention)
 
     cp = command("compare", help="paired t-test and TOST of two pcjepa eval outputs on the same lists")
-    cp.add_argument("a", help="an eval output folder (or its results.json)")
+    cp.add_argument("a", help="an eval output folder (or its results.json), or a pcjepa degrade folder: two "
+                              "sweeps compare each condition's share of each model's own clean success")
     cp.add_argument("b", help="another one, evaluated on the same start-goal lists")
     cp.add_argument("--margin", type=float, default=10.0, help="TOST equivalence margin in points (positive)")
     cp.add_argument("--plot", default=None, help="PNG of both evaluations' success per seed")

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_pcjepa.analysis.stats import paired_comparison
+from torchrl_pcjepa.analysis.stats import check_same_lists, load_eval, paired_comparison, paired_rates
 from torchrl_pcjepa.evaluate import EvalConfig, evaluate
 
-__all__ = ["CONDITIONS", "PAPER_TABLE3", "Condition", "degrade", "format_degrade_table", "paper_share",
-           "select_conditions"]
+__all__ = ["CONDITIONS", "PAPER_TABLE3", "Condition", "compare_sweeps", "degrade", "format_degrade_table",
+           "paper_share", "select_conditions"]
 
 
 @dataclass(frozen=True)
@@ -144,6 +144,65 @@ def degrade(ckpt, data, out, cfg: EvalConfig | None = None, workers: int = 1, pr
                "episodes": cfg.episodes, "rows": rows}
     _write(out, summary)
     return rows
+
+
+def compare_sweeps(a, b, margin: float = 10.0) -> str:
+    """Two models' sweeps (``pcjepa degrade`` folders) on the same lists, condition by condition:
+    each model's success as a per-seed share of its own clean success, and the paired comparison of
+    those shares over the seeds, the paper's reading of which model "holds up better". Conditions
+    finished in only one folder are left out; the result is a Markdown table.
+
+    Examples:
+        >>> print(compare_sweeps("docs/evals/tworoom-lewm-degrade-10x50",
+        ...                      "docs/evals/tworoom-pdj-degrade-10x50"))  # doctest: +SKIP
+    """
+    a, b = Path(a), Path(b)
+    clean_a, clean_b = load_eval(a / "clean"), load_eval(b / "clean")
+    check_same_lists(clean_a, clean_b)
+    ca, cb = (np.asarray(x, np.float64) for x in paired_rates(clean_a, clean_b))
+    if (ca == 0).any() or (cb == 0).any():
+        raise ValueError(f"a seed with no clean success has no share of it: {a / 'clean'} per seed {ca.tolist()}, "
+                         f"{b / 'clean'} per seed {cb.tolist()}")
+    scene, models = clean_a["scene"], [_sweep_model(f, r) for f, r in ((a, clean_a), (b, clean_b))]
+    lines = [f"A: {a} ({models[0]}), clean {ca.mean():.1f} %", f"B: {b} ({models[1]}), clean {cb.mean():.1f} %",
+             f"paired over {len(ca)} seeds × {clean_a['config'].get('episodes')} episodes ({scene}); share: "
+             "success as % of the model's own clean success, seed by seed", "",
+             f"| condition | A success % | B success % | A share | B share | Δ share (A − B) [95 % CI] | paired p "
+             f"| TOST p (±{margin:g}) | paper: A / B share |", "|---|---|---|---|---|---|---|---|---|"]
+    compared = 0
+    for cond in CONDITIONS[1:]:
+        if not all((f / cond.slug / "results.json").exists() for f in (a, b)):
+            continue
+        ra, rb = load_eval(a / cond.slug), load_eval(b / cond.slug)
+        check_same_lists(ra, clean_a)
+        check_same_lists(rb, clean_a)
+        sa = 100 * np.asarray(paired_rates(clean_a, ra)[1]) / ca
+        sb = 100 * np.asarray(paired_rates(clean_a, rb)[1]) / cb
+        r = paired_comparison(sa, sb, margin=margin)
+        paper = [paper_share(scene, m, cond.kind, cond.scope) for m in models]
+        theirs = " / ".join("—" if c is None else f"{c:.1f}" for c in paper)
+        lines.append(f"| {cond.name} | {ra['mean']:.1f} | {rb['mean']:.1f} | {sa.mean():.1f} | {sb.mean():.1f} | "
+                     f"{r.diff:+.1f} [{r.ci95[0]:+.1f}, {r.ci95[1]:+.1f}] | {_p(r.p_ttest)} | {_p(r.p_tost)} | {theirs} |")
+        compared += 1
+    if not compared:
+        raise ValueError(f"no degraded condition has finished in both {a} and {b}")
+    return "\n".join(lines)
+
+
+def _sweep_model(folder: Path, clean: dict) -> str | None:
+    """The world-model kind a sweep evaluated: its ``degrade.json``'s, else its card's."""
+    if (folder / "degrade.json").exists():
+        return json.loads((folder / "degrade.json").read_text()).get("model")
+    from torchrl_pcjepa.models import world_model_kind
+
+    try:
+        return world_model_kind(clean["checkpoint"]) if clean.get("checkpoint") else None
+    except (OSError, ValueError):  # the card is not on this machine: no paper column
+        return None
+
+
+def _p(p: float) -> str:
+    return "—" if p != p else ("< 0.001" if p < 0.001 else f"{p:.3f}")
 
 
 def format_degrade_table(summary: dict) -> str:
