@@ -109,6 +109,29 @@ def test_pairs_stay_inside_one_episode_at_the_offsets_asked_for():
         PairSampler(torch.tensor([[0, 5]]), 5, 25, torch.Generator())
 
 
+def test_every_step_the_shortcut_teacher_takes_is_one_its_student_learns():
+    """Self-consistency learns a step of 2d from two teacher steps of d; the chain is anchored only
+    if the finest d the teacher takes is trained by flow matching. With flow matching at step 0
+    instead, the finest step was never trained and one-step samples of a Two-Room head trained on
+    100 episodes landed farther from the goal latent than the current latent (val_ratio 3.7)."""
+    head = _head("shortcut")
+    cfg = head.cfg
+    taught, queried = set(), set()
+    velocity = head.net.velocity
+
+    def record(x, t, d, cond):
+        (taught if torch.is_grad_enabled() else queried).update(d.tolist())
+        return velocity(x, t, d, cond)
+
+    head.net.velocity = record
+    ema = ema_copy(head, 0.9)
+    ema.module.velocity = record
+    pos = torch.tensor([4.0, 0.0, 0.1]).expand(256, 3)
+    head.train().loss(pos, torch.randn(256, 32), None, ema)
+    assert queried == {0.5 ** k for k in range(1, cfg.max_doublings + 1)}
+    assert queried <= taught and min(taught) == 0.5 ** cfg.max_doublings and 1.0 in taught
+
+
 @pytest.mark.slow  # 1,500 training steps: about 30 s on a quiet 2-core machine
 def test_the_shortcut_samples_one_of_the_latents_a_target_shares():
     # Two latents share every target (Cube: the arm is free at the goal); the one-step sample must

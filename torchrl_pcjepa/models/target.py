@@ -109,20 +109,24 @@ class TargetConfig:
 
 def target_preset(name: str, head: str = "mlp", use_z: bool = False) -> TargetConfig:
     """The paper's head (``"paper"``) or one that trains in minutes on two CPU cores (``"cpu"``:
-    width 256, hidden 512, 3 blocks, batch 256, 30 epochs, EMA 0.995, shortcut steps down to 1/16).
+    width 256, hidden 512, 3 blocks, batch 256, EMA 0.995, shortcut steps down to 1/16; 30 epochs
+    for the MLP, 150 for the shortcut).
 
     A CPU run takes a few thousand steps: over those a 0.999 average would still hold mostly the
     initial weights, and self-consistency has to carry the one-step map up through fewer doublings
     (on a two-mode test, 1,500 steps put 88 % of one-step samples on a mode with steps down to 1/8).
+    It carries it up one doubling at a time: on 100 Two-Room episodes (24 steps an epoch) the
+    one-step sample's validation error stays near that of a random latent (1.8 against the MLP's
+    0.06, standardised) through 30 epochs and falls to 0.08 by epoch 150.
 
     Examples:
-        >>> target_preset("cpu", "shortcut").width, target_preset("paper").hidden
-        (256, 2048)
+        >>> target_preset("cpu", "shortcut").epochs, target_preset("cpu").epochs, target_preset("paper").hidden
+        (150, 30, 2048)
     """
     cfg = TargetConfig(head=head, use_z=use_z)
     if name == "cpu":
-        return dataclasses.replace(cfg, width=256, hidden=512, blocks=3, batch_size=256, epochs=30, ema=0.995,
-                                   max_doublings=4)
+        return dataclasses.replace(cfg, width=256, hidden=512, blocks=3, batch_size=256, ema=0.995, max_doublings=4,
+                                   epochs=150 if head == "shortcut" else 30)
     if name != "paper":
         raise ValueError(f"unknown preset {name!r}; valid: paper, cpu")
     return cfg
@@ -321,9 +325,12 @@ class TargetHead(nn.Module):
              ema: nn.Module | None = None) -> torch.Tensor:
         """The training loss on a batch of pairs (standardised latent units).
 
-        MLP: mean squared error to the goal latent. Shortcut: flow matching (step size 0) on
-        ``1 − bootstrap_fraction`` of the batch, self-consistency against ``ema`` (the EMA copy of
-        the velocity network) on the rest.
+        MLP: mean squared error to the goal latent. Shortcut: flow matching on ``1 −
+        bootstrap_fraction`` of the batch, self-consistency against ``ema`` (the EMA copy of the
+        velocity network) on the rest. Flow matching trains the finest step, ``2^-max_doublings``,
+        the smallest one the self-consistency targets query: each larger step is then learnt from
+        two of the next smaller, down to one the data fits (at step 0 instead, the finest step
+        would never be trained and the one-step sample would stand on an untrained chain).
         """
         pos, others = self.inputs(target, z)
         x1 = self.standardise(z_goal)
@@ -334,11 +341,11 @@ class TargetHead(nn.Module):
         nb = int(round(b * cfg.bootstrap_fraction))
         x0 = torch.randn_like(x1)
         cond = net.cond(pos, others)
-        # Flow matching: uniform t on the finest grid, step size 0, velocity x1 − x0.
+        # Flow matching: uniform t on the finest grid, the finest step size, velocity x1 − x0.
         finest = 2 ** cfg.max_doublings
         t = torch.randint(0, finest, (b - nb,), device=x1.device) / finest
         xt = (1 - t[:, None]) * x0[nb:] + t[:, None] * x1[nb:]
-        flow = (net.velocity(xt, t, torch.zeros_like(t), cond[nb:]) - (x1[nb:] - x0[nb:])).square().mean()
+        flow = (net.velocity(xt, t, torch.full_like(t, 1 / finest), cond[nb:]) - (x1[nb:] - x0[nb:])).square().mean()
         if nb == 0:
             return flow
         # Self-consistency: a step of 2d equals two EMA steps of d, with t on the grid of 2d.
