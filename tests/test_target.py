@@ -1,6 +1,10 @@
 """Planning toward a commanded 3-D target: the heads, their training, the Transform, the evaluation."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -179,6 +183,14 @@ def test_train_goal_learns_resumes_and_serves_only_its_world_model(reacher_data,
     wm = load_world_model(reacher_ckpt)
     head = load_target_head(tmp_path / "run" / "head.json", wm)
     assert head.cfg.head == kind and head.world_model_sha256 == wm.card["weights_sha256"]
+    if kind == "shortcut":  # the step diagnostic integrates the head at every step size it learnt
+        script = Path(__file__).resolve().parents[1] / "scripts" / "shortcut_steps.py"
+        run = subprocess.run([sys.executable, str(script), str(tmp_path / "run" / "head.json"), "--data",
+                              str(reacher_data), "--frames", "16"], capture_output=True, text=True,
+                             env={**os.environ, "OMP_NUM_THREADS": "1"})
+        assert run.returncode == 0, run.stderr
+        steps = [line.split(" | ")[0] for line in run.stdout.splitlines() if " × 1/" in line]
+        assert steps == [f"| {2 ** k} × 1/{2 ** k}" for k in range(cfg.max_doublings + 1)]
     torch.manual_seed(1)
     other = save_world_model(tmp_path / "other", PointJEPA(tiny_config("reacher")), [0.0, 0.0], [1.0, 1.0])
     with pytest.raises(TargetHeadError, match="pcjepa train-goal"):
