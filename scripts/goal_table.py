@@ -1,7 +1,7 @@
 """The target-to-latent table of docs/goals.md (the paper's Table 4) from ``pcjepa eval`` outputs.
 
     python scripts/goal_table.py --scene cube --eval-dir work/eval --reference work/eval/cube-point-lewm-goal-cloud-3x10 \
-        --random work/eval/cube-random-3x10 --out docs/goal_table_cube.md [--model point-delta-jepa]
+        --random work/eval/cube-random-3x10 --out docs/goal_table_cube.md [--model point-delta-jepa] [--suffix=-10x50]
 
 Reads the four evaluations ``scripts/target_heads.sh`` writes (``SCENE-MODEL-target-{mlp,mlp-z,
 shortcut,shortcut-z}SUFFIX`` under ``--eval-dir``; ``SCENE-target-*``, as earlier runs named them,
