@@ -182,6 +182,30 @@ def test_a_journal_written_before_a_setting_existed_still_resumes(ds, tmp_path):
     assert evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)["per_seed"] == first["per_seed"]
 
 
+def test_a_journal_from_before_datasets_recorded_their_policy_resumes_on_the_same_data(ds, tmp_path):
+    import hashlib
+    import shutil
+
+    cfg = EvalConfig(seeds=(0,), episodes=2, policy="random")
+    first = evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)
+    # The same data as collected before meta.json recorded the data policy: the journal names it
+    # by the hash of that meta.json.
+    meta = json.loads((ds.folder / "meta.json").read_text())
+    assert meta["extra"].pop("policy") == {}
+    path = tmp_path / "a" / "episodes.jsonl"
+    header, *rest = path.read_text().splitlines(keepends=True)
+    old = json.loads(header)
+    old["identity"]["dataset_meta_sha256"] = hashlib.sha256(json.dumps(meta).encode()).hexdigest()
+    path.write_text(json.dumps(old) + "\n" + "".join(rest))
+    assert evaluate(ds.folder, cfg, out=tmp_path / "a", progress=False)["per_seed"] == first["per_seed"]
+    # Data collected with another policy is not that dataset, whatever its journal says.
+    noisy = shutil.copytree(ds.folder, tmp_path / "noisy")
+    meta["extra"]["policy"] = {"noise": 0.5}
+    (noisy / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="another run .*dataset"):
+        evaluate(noisy, cfg, out=tmp_path / "a", progress=False)
+
+
 def test_seeds_default_to_the_papers_and_parse_counts_and_lists():
     from torchrl_pcjepa.evaluate import PAPER_SEEDS, parse_seeds
 

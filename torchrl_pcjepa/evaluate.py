@@ -155,6 +155,31 @@ def seed_task_hashes(tasks) -> dict[str, str]:
     return {seed: h.hexdigest() for seed, h in per_seed.items()}
 
 
+def dataset_meta_shas(folder) -> set[str]:
+    """The SHA-256s that name the dataset in ``folder`` in a journal: that of its ``meta.json`` and,
+    for data collected with the scene's default data policy, that of the same file as it was written
+    before collections recorded their policy (``extra.policy``), so an evaluation journaled then
+    resumes on the same data collected today.
+
+    Examples:
+        >>> import json, tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "meta.json").write_text(json.dumps({"scene": "reacher", "extra": {"seed": 0}}))
+        >>> before = dataset_meta_shas(d)
+        >>> _ = (d / "meta.json").write_text(json.dumps({"scene": "reacher", "extra": {"seed": 0, "policy": {}}}))
+        >>> before < dataset_meta_shas(d)
+        True
+    """
+    raw = (Path(folder) / "meta.json").read_bytes()
+    shas = {hashlib.sha256(raw).hexdigest()}
+    meta = json.loads(raw)
+    extra = meta.get("extra")
+    if isinstance(extra, dict) and extra.get("policy") == {}:
+        del extra["policy"]  # the key was added last, so the rest keeps its order
+        shas.add(hashlib.sha256(json.dumps(meta).encode()).hexdigest())
+    return shas
+
+
 def run_identity(ds, tasks, ckpt=None, goal_ckpt=None) -> dict:
     """What a run is, by content: SHA-256 of the dataset's ``meta.json``, of the task list
     (seed, episode number, start and goal states) and, for a model (and a target head), of its
@@ -367,7 +392,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
         "scene": ds.scene, "data": recorded_path(data),
         "checkpoint": None if ckpt is None else recorded_path(ckpt), "config": asdict(cfg),
-        "identity": identity, "versions": package_versions()})))
+        "identity": identity, "versions": package_versions()})), dataset_meta_shas(ds.folder))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
     bar = progress_bar(total=len(tasks), initial=len(tasks) - len(todo),
@@ -417,9 +442,10 @@ class _Journal:
     flushed to disk as it comes; a line cut short by a kill is dropped on resume.
 
     A journal resumes only a run with the same content identity and configuration; the paths it
-    records are for people (a dataset or checkpoint moved elsewhere still resumes)."""
+    records are for people (a dataset or checkpoint moved elsewhere still resumes). ``dataset_shas``
+    are the names the dataset may have in an older journal (:func:`dataset_meta_shas`)."""
 
-    def __init__(self, out: Path, header: dict) -> None:
+    def __init__(self, out: Path, header: dict, dataset_shas: set[str] = frozenset()) -> None:
         out.mkdir(parents=True, exist_ok=True)
         self.path, self.done = out / "episodes.jsonl", {}
         if self.path.exists():
@@ -428,7 +454,7 @@ class _Journal:
             lines = raw[:whole].decode().splitlines()
             if lines:
                 theirs = _journal_line(self.path, lines[0], 1)
-                diff = _differences(theirs, header)
+                diff = _differences(theirs, header, dataset_shas)
                 if diff:
                     raise ValueError(f"{out} holds an evaluation of another run (different "
                                      f"{', '.join(diff)}); use another --out or delete {self.path}")
@@ -469,16 +495,19 @@ def _journal_line(path: Path, line: str, number: int) -> dict:
     return record
 
 
-def _differences(theirs: dict, ours: dict) -> list[str]:
+def _differences(theirs: dict, ours: dict, dataset_shas: set[str] = frozenset()) -> list[str]:
     """What makes two journal headers different runs: the scene, the configuration and every
-    content hash (a journal without hashes predates them and cannot prove it is the same run)."""
+    content hash (a journal without hashes predates them and cannot prove it is the same run).
+    ``dataset_shas`` are other names of our dataset (:func:`dataset_meta_shas`)."""
     diff = ["scene"] * (theirs.get("scene") != ours.get("scene"))
     diff += ["config"] * (_with_defaults(theirs.get("config") or {}) != _with_defaults(ours["config"]))
     mine, other = ours["identity"], theirs.get("identity") or {}
     names = {"weights_sha256": "model weights", "card_sha256": "model card",
              "goal_weights_sha256": "target-head weights", "goal_card_sha256": "target-head card",
              "dataset_meta_sha256": "dataset", "tasks_sha256": "start-goal tasks"}
-    return diff + [names[k] for k in mine if other.get(k) != mine[k]]
+    same = {k: other.get(k) == mine[k] for k in mine}
+    same["dataset_meta_sha256"] = same.get("dataset_meta_sha256") or other.get("dataset_meta_sha256") in dataset_shas
+    return diff + [names[k] for k in mine if not same[k]]
 
 
 def _with_defaults(config: dict) -> dict:
