@@ -206,6 +206,32 @@ def test_a_journal_from_before_datasets_recorded_their_policy_resumes_on_the_sam
         evaluate(noisy, cfg, out=tmp_path / "a", progress=False)
 
 
+@pytest.mark.heavy
+def test_a_journal_from_before_cards_were_sealed_resumes_with_the_sealed_card(ds, tmp_path):
+    import hashlib
+
+    import torch
+
+    torch.manual_seed(0)
+    card = save_world_model(tmp_path / "m", PointJEPA(tiny_config("reacher")).eval(),
+                            ds.meta.action_mean, ds.meta.action_std)
+    cfg = EvalConfig(seeds=(0,), episodes=1)
+    first = evaluate(ds.folder, cfg, ckpt=card, out=tmp_path / "e", progress=False)
+    path = tmp_path / "e" / "episodes.jsonl"
+    header, *rest = path.read_text().splitlines(keepends=True)
+    old = json.loads(header)
+    unsealed = json.loads(card.read_text())
+    unsealed.pop("card_sha256")  # the card as written before cards carried their seal
+    old["identity"]["card_sha256"] = hashlib.sha256(json.dumps(unsealed, indent=1).encode()).hexdigest()
+    path.write_text(json.dumps(old) + "\n" + "".join(rest))
+    assert evaluate(ds.folder, cfg, ckpt=card, out=tmp_path / "e", progress=False)["per_seed"] == first["per_seed"]
+    unsealed["stats"] = {"edited": True}  # a card with other content is another run
+    old["identity"]["card_sha256"] = hashlib.sha256(json.dumps(unsealed, indent=1).encode()).hexdigest()
+    path.write_text(json.dumps(old) + "\n" + "".join(rest))
+    with pytest.raises(ValueError, match="another run .*model card"):
+        evaluate(ds.folder, cfg, ckpt=card, out=tmp_path / "e", progress=False)
+
+
 def test_seeds_default_to_the_papers_and_parse_counts_and_lists():
     from torchrl_pcjepa.evaluate import PAPER_SEEDS, parse_seeds
 

@@ -9,7 +9,9 @@ episode is seeded by its own number, so its outcome depends neither on the worke
 on the episodes before it; with an output folder every finished episode is journaled there, and a
 run that was killed resumes where it stopped. A journal is identified by content (the SHA-256 of the
 model's weights and card, of the dataset's ``meta.json`` and of the task list), so a checkpoint or
-dataset replaced under the same path is refused instead of mixed in. The journal's first line and
+dataset replaced under the same path is refused instead of mixed in; a journal written before cards
+carried their seal or datasets their data policy names the same content by the file as it was then
+(:func:`identity_aliases`), and resumes. The journal's first line and
 ``results.json`` record the package versions they ran under (information: a resume under other
 versions is not refused, and the summary records those of the run that finished it).
 
@@ -178,6 +180,28 @@ def dataset_meta_shas(folder) -> set[str]:
         del extra["policy"]  # the key was added last, so the rest keeps its order
         shas.add(hashlib.sha256(json.dumps(meta).encode()).hexdigest())
     return shas
+
+
+def card_shas(path) -> set[str]:
+    """The SHA-256s that name the card at ``path`` in a journal: that of the file and that of the
+    same card as written before cards were sealed (without ``card_sha256``), so an evaluation
+    journaled then resumes with the card that only gained its seal since."""
+    raw = Path(path).read_bytes()
+    card = json.loads(raw)
+    card.pop("card_sha256", None)
+    unsealed = json.dumps(card, indent=1, allow_nan=False).encode()  # as save_world_model writes it
+    return {hashlib.sha256(raw).hexdigest(), hashlib.sha256(unsealed).hexdigest()}
+
+
+def identity_aliases(ds, ckpt=None, goal_ckpt=None) -> dict[str, set[str]]:
+    """Other hashes an older journal may record for this run's dataset and cards
+    (:func:`dataset_meta_shas`, :func:`card_shas`), by identity key."""
+    out = {"dataset_meta_sha256": dataset_meta_shas(ds.folder)}
+    if ckpt is not None:
+        out["card_sha256"] = card_shas(Path(ckpt).with_suffix(".json"))
+    if goal_ckpt is not None:
+        out["goal_card_sha256"] = card_shas(Path(goal_ckpt).with_suffix(".json"))
+    return out
 
 
 def run_identity(ds, tasks, ckpt=None, goal_ckpt=None) -> dict:
@@ -392,7 +416,7 @@ def evaluate(data, cfg: EvalConfig, ckpt=None, out=None, workers: int = 1, progr
     journal = None if out is None else _Journal(Path(out), json.loads(json.dumps({
         "scene": ds.scene, "data": recorded_path(data),
         "checkpoint": None if ckpt is None else recorded_path(ckpt), "config": asdict(cfg),
-        "identity": identity, "versions": package_versions()})), dataset_meta_shas(ds.folder))
+        "identity": identity, "versions": package_versions()})), identity_aliases(ds, ckpt, cfg.goal_ckpt))
     done = {} if journal is None else journal.done
     todo = [t for t in tasks if t[3] not in done]
     bar = progress_bar(total=len(tasks), initial=len(tasks) - len(todo),
@@ -442,10 +466,10 @@ class _Journal:
     flushed to disk as it comes; a line cut short by a kill is dropped on resume.
 
     A journal resumes only a run with the same content identity and configuration; the paths it
-    records are for people (a dataset or checkpoint moved elsewhere still resumes). ``dataset_shas``
-    are the names the dataset may have in an older journal (:func:`dataset_meta_shas`)."""
+    records are for people (a dataset or checkpoint moved elsewhere still resumes). ``aliases`` are
+    the hashes an older journal may hold for the same dataset and cards (:func:`identity_aliases`)."""
 
-    def __init__(self, out: Path, header: dict, dataset_shas: set[str] = frozenset()) -> None:
+    def __init__(self, out: Path, header: dict, aliases: dict[str, set[str]] | None = None) -> None:
         out.mkdir(parents=True, exist_ok=True)
         self.path, self.done = out / "episodes.jsonl", {}
         if self.path.exists():
@@ -454,7 +478,7 @@ class _Journal:
             lines = raw[:whole].decode().splitlines()
             if lines:
                 theirs = _journal_line(self.path, lines[0], 1)
-                diff = _differences(theirs, header, dataset_shas)
+                diff = _differences(theirs, header, aliases or {})
                 if diff:
                     raise ValueError(f"{out} holds an evaluation of another run (different "
                                      f"{', '.join(diff)}); use another --out or delete {self.path}")
@@ -495,19 +519,18 @@ def _journal_line(path: Path, line: str, number: int) -> dict:
     return record
 
 
-def _differences(theirs: dict, ours: dict, dataset_shas: set[str] = frozenset()) -> list[str]:
+def _differences(theirs: dict, ours: dict, aliases: dict[str, set[str]] | None = None) -> list[str]:
     """What makes two journal headers different runs: the scene, the configuration and every
     content hash (a journal without hashes predates them and cannot prove it is the same run).
-    ``dataset_shas`` are other names of our dataset (:func:`dataset_meta_shas`)."""
+    ``aliases`` holds other hashes of ours, by key, that name the same content."""
     diff = ["scene"] * (theirs.get("scene") != ours.get("scene"))
     diff += ["config"] * (_with_defaults(theirs.get("config") or {}) != _with_defaults(ours["config"]))
     mine, other = ours["identity"], theirs.get("identity") or {}
     names = {"weights_sha256": "model weights", "card_sha256": "model card",
              "goal_weights_sha256": "target-head weights", "goal_card_sha256": "target-head card",
              "dataset_meta_sha256": "dataset", "tasks_sha256": "start-goal tasks"}
-    same = {k: other.get(k) == mine[k] for k in mine}
-    same["dataset_meta_sha256"] = same.get("dataset_meta_sha256") or other.get("dataset_meta_sha256") in dataset_shas
-    return diff + [names[k] for k in mine if not same[k]]
+    aliases = aliases or {}
+    return diff + [names[k] for k in mine if other.get(k) != mine[k] and other.get(k) not in aliases.get(k, ())]
 
 
 def _with_defaults(config: dict) -> dict:
