@@ -478,7 +478,7 @@ class _Journal:
             lines = raw[:whole].decode().splitlines()
             if lines:
                 theirs = _journal_line(self.path, lines[0], 1)
-                diff = _differences(theirs, header, aliases or {})
+                diff = _differences(theirs, header, aliases)
                 if diff:
                     raise ValueError(f"{out} holds an evaluation of another run (different "
                                      f"{', '.join(diff)}); use another --out or delete {self.path}")
